@@ -1,0 +1,143 @@
+"""Linear stability spectra: the phase-locked M x M path and the general 2M x 2M path.
+
+Phase-locked (PHYSICS.md section 2): with psi = zeta_s (phi + x + i y),
+dx/dT = A y, dy/dT = -B x - 2 Gamma y, A = K + diag(phi^2) - (nu + 2 s chi), B = K + diag(3 phi^2) - nu,
+so with sigma in eig(B A): lambda = -Gamma +- sqrt(Gamma^2 - sigma).
+
+General: the eigenvalues of L = S J_F (eq:linear_stability_problem), dense.
+
+Both report the leading eigenvalue (largest real part; among real parts equal to within
+``TIE`` the one closest to the real axis, so that the choice is reproducible) and the localization
+of its eigenmode (fraction of its norm on the first quarter of the sites), computed by inverse
+iteration with a banded factorization. In the conservative case the phase (gauge) mode is an exact
+double zero eigenvalue; round-off would split it by about sqrt(eps) ~ 1e-8, so it is set to zero
+exactly (the sigma = 0 of A phi = 0 on the phase-locked path, the two eigenvalues of smallest modulus
+on the general path).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, solve_banded
+
+from workers.lattice import Lattice, linearization_banded, linearization_dense
+
+__all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_index", "TIE"]
+
+TIE = 1e-9
+
+
+@dataclass
+class Spectrum:
+    eigenvalues: np.ndarray  # all eigenvalues lambda (2M, complex)
+    leading: complex
+    mode: np.ndarray | None  # eigenmode of the leading eigenvalue in (x, y) / (du, dv) site order, (2, M) complex
+    mode_localization: float
+
+    @property
+    def max_re_lambda(self) -> float:
+        return float(self.leading.real)
+
+
+def leading_index(lam: np.ndarray) -> int:
+    """Index of the rightmost eigenvalue; ties within TIE go to the smallest |Im|."""
+    re = lam.real
+    top = re.max()
+    cand = np.flatnonzero(re >= top - TIE)
+    absim = np.abs(lam.imag[cand])
+    best = cand[absim <= absim.min() + TIE]
+    return int(best[np.argmax(lam.imag[best])])  # of a conjugate pair, the one with Im >= 0
+
+
+def _localization(mode: np.ndarray, quarter: int) -> float:
+    w = np.abs(mode[0]) ** 2 + np.abs(mode[1]) ** 2
+    tot = w.sum()
+    return float(w[:quarter].sum() / tot) if tot > 0 else float("nan")
+
+
+def _inverse_iteration(ab: np.ndarray, bands: tuple[int, int], shift: complex, n: int, iters: int = 3) -> np.ndarray:
+    """Eigenvector of the banded matrix for the eigenvalue nearest ``shift``."""
+    lower, upper = bands
+    a = ab.astype(complex)
+    a[upper] -= shift * (1 + 1e-11) + 1e-13  # keep the shifted matrix just off singular
+    rng = np.random.default_rng(12345)
+    v = rng.standard_normal(n) + 1j * rng.standard_normal(n)
+    for _ in range(iters):
+        try:
+            v = solve_banded(bands, a, v, check_finite=False)
+        except (LinAlgError, ValueError):
+            break
+        nv = np.linalg.norm(v)
+        if not np.isfinite(nv) or nv == 0:
+            return np.full(n, np.nan, dtype=complex)
+        v = v / nv
+    return v
+
+
+def _pentadiagonal_banded(m: np.ndarray) -> np.ndarray:
+    n = m.shape[0]
+    ab = np.zeros((5, n), dtype=m.dtype)
+    for k in range(-2, 3):
+        d = np.diagonal(m, k)
+        if k >= 0:
+            ab[2 - k, k:] = d
+        else:
+            ab[2 - k, : n + k] = d
+    return ab
+
+
+def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, gamma: float, branch: int,
+                          with_mode: bool = True) -> Spectrum:
+    k = lat.k_dense()
+    p2 = phi * phi
+    a = k + np.diag(p2 - (nu + 2 * branch * chi))
+    b = k + np.diag(3 * p2 - nu)
+    ba = b @ a
+    sigma = np.linalg.eigvals(ba)
+    if chi == 0.0:
+        # A phi = 0 exactly: the phase mode has sigma = 0
+        j = int(np.argmin(np.abs(sigma)))
+        if abs(sigma[j]) < 1e-8 * max(1.0, np.abs(ba).max()):
+            sigma[j] = 0.0
+    root = np.sqrt(gamma * gamma - sigma.astype(complex))
+    lam_plus = -gamma + root
+    lam = np.concatenate([lam_plus, -gamma - root])
+    j = leading_index(lam_plus)
+    leading = complex(lam_plus[j])
+    mode = None
+    mloc = float("nan")
+    if with_mode:
+        y = _inverse_iteration(_pentadiagonal_banded(ba), (2, 2), sigma[j], lat.sites)
+        if abs(leading) > 1e-8:
+            x = (a @ y) / leading
+        else:
+            try:
+                x = -(leading + 2 * gamma) * np.linalg.solve(b, y)
+            except np.linalg.LinAlgError:
+                x = np.zeros_like(y)
+            if not np.all(np.isfinite(x)) or np.linalg.norm(x) > 1e8 * np.linalg.norm(y):
+                x = np.zeros_like(y)
+        mode = np.vstack([x, y])
+        mloc = _localization(mode, lat.quarter)
+    return Spectrum(lam, leading, mode, mloc)
+
+
+def general_spectrum(x: np.ndarray, lat: Lattice, omega: float, gamma: float, h: float,
+                     with_mode: bool = True) -> Spectrum:
+    lin = linearization_dense(x, lat, omega, gamma, h)
+    lam = np.linalg.eigvals(lin)
+    if gamma == 0.0 and h == 0.0:
+        small = np.argsort(np.abs(lam))[:2]
+        if np.all(np.abs(lam[small]) < 1e-5):
+            lam[small] = 0.0
+    j = leading_index(lam)
+    leading = complex(lam[j])
+    mode = None
+    mloc = float("nan")
+    if with_mode:
+        v = _inverse_iteration(linearization_banded(x, lat, omega, gamma, h), (3, 3), leading, x.size)
+        mode = np.vstack([v[0::2], v[1::2]])
+        mloc = _localization(mode, lat.quarter)
+    return Spectrum(lam, leading, mode, mloc)
