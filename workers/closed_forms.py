@@ -127,7 +127,12 @@ def paper_tau(h: float, gamma: float, branch: int) -> float:
 
 
 def paper_zeta(h: float, gamma: float, branch: int) -> complex:
-    """zeta_s = (1 + i tau_s) / sqrt(1 + tau_s^2) (eq:zeta_s)."""
+    """zeta_s = (1 + i tau_s) / sqrt(1 + tau_s^2) (eq:zeta_s).
+
+    At Gamma = 0 the formula is 0/0; its limit is 1 when s h > 0 and i when s h < 0 (tau -> infinity).
+    """
+    if gamma == 0.0:
+        return 1.0 + 0j if branch * h >= 0 else 1j
     t = paper_tau(h, gamma, branch)
     return complex((1 + 1j * t) / np.sqrt(1 + t * t))
 

@@ -12,8 +12,9 @@ stops early, ``report`` says where and why.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Protocol
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg import LinAlgError, solve_banded
@@ -127,6 +128,11 @@ class Continuation:
                 return x, p, NewtonResult(x, False, it, res, "Newton step is not finite")
         return x, p, NewtonResult(x, False, s.max_iter, res, "no convergence")
 
+    def _newton_at(self, p: float, x0: np.ndarray) -> NewtonResult:
+        """Natural-parameter Newton at fixed p."""
+        return newton(lambda y: self.problem.residual(y, p), lambda y: self.problem.jacobian(y, p), self._solve, x0,
+                      tol=self.settings.tol, max_iter=self.settings.max_iter)
+
     def _acceptable(self, x_old: np.ndarray, x_pred: np.ndarray, x_new: np.ndarray) -> bool:
         s = self.settings
         predicted = float(np.max(np.abs(x_pred - x_old)))
@@ -145,8 +151,7 @@ class Continuation:
         i = 0
         # a first target at the start itself
         while i < targets.size and abs(targets[i] - self.p) <= 1e-14 * max(1.0, abs(self.p)):
-            r = newton(lambda y: self.problem.residual(y, self.p), lambda y: self.problem.jacobian(y, self.p),
-                       self._solve, self.x, tol=s.tol, max_iter=s.max_iter)
+            r = self._newton_at(self.p, self.x)
             rep.newton_iterations += r.iterations
             if not r.converged:
                 rep.reason = f"no convergence at the start p={self.p:.6g}: {r.message}"
@@ -173,8 +178,7 @@ class Continuation:
             if tp > 0 and self.p + self.ds * tp >= target - 1e-15:
                 # land exactly on the target with a natural-parameter corrector
                 pred = self.x + t[:-1] * (target - self.p) / tp
-                r = newton(lambda y: self.problem.residual(y, target), lambda y: self.problem.jacobian(y, target),
-                           self._solve, pred, tol=s.tol, max_iter=s.max_iter)
+                r = self._newton_at(target, pred)
                 rep.newton_iterations += r.iterations
                 if r.converged and self._acceptable(self.x, pred, r.x):
                     try:
@@ -208,8 +212,8 @@ class Continuation:
                     if t[-1] <= 0:
                         backward_steps += 1
                         if self.p < targets[0] - 1.0 or backward_steps > 2000:
-                            rep.reason = (f"the branch turned back at a fold near p={rep.folds[-1] if rep.folds else p_max:.6g}"
-                                          " and did not come forward again")
+                            fold = rep.folds[-1] if rep.folds else p_max
+                            rep.reason = f"the branch turned back at a fold near p={fold:.6g} and did not come forward"
                             break
                     continue
                 rep.rejected += 1

@@ -7,8 +7,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.linalg import LinAlgError, solve_banded
@@ -61,7 +61,8 @@ def newton(
         return NewtonResult(x, True, 0, res, "initial guess is a root")
     for it in range(1, max_iter + 1):
         try:
-            dx = solve(jacobian(x), -f)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                dx = solve(jacobian(x), -f)
         except (LinAlgError, ValueError) as exc:
             return NewtonResult(x, False, it, res, f"singular Jacobian ({exc})")
         step = float(np.max(np.abs(dx)))

@@ -1,0 +1,141 @@
+"""``sweep point``: one edge state, continued from the onset: its numbers, its profile and spectrum."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+from sweep.errors import InputError
+from sweep.validate import choice, finite, positive, positive_int
+
+__all__ = ["register", "point_summary", "add_state_arguments", "state_parameters"]
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def add_state_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments that name one state (shared with ``sweep simulate``)."""
+    p.add_argument("--omega", type=_float, required=True, help="detuning omega")
+    p.add_argument("--c1", type=_float, required=True, help="intra-cell coupling c1 (0 < c1 < c2)")
+    p.add_argument("--h", type=_float, default=0.0, help="parametric drive h (default 0)")
+    p.add_argument("--gamma", type=_float, default=0.0, help="damping Gamma >= 0 (default 0)")
+    p.add_argument("--branch", type=_int, default=1, help="phase-locked branch s: 1 or -1 (default 1)")
+    p.add_argument("--cells", type=_int, default=50, help="unit cells N (default 50)")
+    p.add_argument("--c2", type=_float, default=1.0, help="inter-cell coupling c2 (default 1)")
+    p.add_argument("--boundary", default="paper", help="'paper' (2N-1 sites, default) or 'open' (2N sites)")
+    p.add_argument("--method", default="phase-locked", help="'phase-locked' (default) or 'general'")
+    p.add_argument("--tol", type=_float, default=1e-10, help="Newton tolerance on the residual (max norm)")
+    p.add_argument("--max-iter", type=_int, default=30, help="Newton iterations per point")
+
+
+def state_parameters(args) -> dict:
+    """Validated state parameters from parsed arguments (InputError naming the field otherwise)."""
+    from workers.lattice import BOUNDARIES
+    from workers.states import METHODS
+
+    omega = finite("omega", args.omega)
+    c1 = positive("c1", args.c1)
+    c2 = positive("c2", args.c2)
+    h = finite("h", args.h)
+    gamma = finite("gamma", args.gamma)
+    if gamma < 0:
+        raise InputError(f"`gamma` must be >= 0 (got {gamma:g}).")
+    choice("branch", args.branch, (1, -1))
+    cells = positive_int("cells", args.cells)
+    choice("boundary", args.boundary, BOUNDARIES)
+    choice("method", args.method, METHODS)
+    tol = positive("tol", args.tol)
+    max_iter = positive_int("max-iter", args.max_iter)
+    if not c1 < c2:
+        raise InputError(f"`c1` must be below `c2` = {c2:g} for a topological edge (got {c1:g}).")
+    if abs(h) < gamma:
+        raise InputError(f"`h` must satisfy |h| >= gamma = {gamma:g} for a phase-locked state (got {h:g}).")
+    from workers import closed_forms as cf
+
+    onset = cf.onset_omega(h, gamma, args.branch)
+    if not omega > onset:
+        raise InputError(f"`omega` must be above the onset s*chi = {onset:.6g} of branch {args.branch} "
+                         f"(got {omega:g}): no edge state below it.")
+    return dict(omega=omega, c1=c1, h=h, gamma=gamma, branch=args.branch, cells=cells, c2=c2,
+                boundary=args.boundary, method=args.method, tol=tol, max_iter=max_iter)
+
+
+def _clean(x: float):
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
+
+
+def point_summary(state) -> dict:
+    """The JSON object of ``sweep point --json`` (keys of DESIGN.md, plus the parameters)."""
+    from workers import closed_forms as cf
+    from workers.status import FLAGS
+
+    names = {v: k for k, v in FLAGS.items()}
+    spec = state.spectrum
+    lead = spec.leading if spec is not None else complex("nan")
+    out = {
+        "status": names[state.status],
+        "status_code": state.status,
+        "message": state.message,
+        "omega": state.omega, "c1": state.c1, "c2": state.lattice.c2, "h": state.h, "gamma": state.gamma,
+        "branch": state.branch, "cells": state.lattice.cells, "sites": state.lattice.sites,
+        "boundary": state.lattice.boundary, "method": state.method, "nu": state.nu,
+        "power": state.power,
+        "max_re_lambda": lead.real,
+        "leading_eigenvalue": [lead.real, abs(lead.imag)],
+        "instability": ("none" if not lead.real > 0 else "oscillatory" if abs(lead.imag) > 1e-9 else "exponential"),
+        "edge_amplitude": abs(state.psi[0]) if state.psi is not None else float("nan"),
+        "localization": state.localization,
+        "mode_localization": spec.mode_localization if spec is not None else float("nan"),
+        "power_paper": float(cf.paper_power(state.nu, state.c1, state.lattice.c2)),
+        "power_onset_slope": cf.onset_slope(state.c1, state.lattice.c2) * state.nu,
+        "newton_iterations": state.newton_iterations,
+        "residual": state.residual,
+    }
+    return {k: ([_clean(v) for v in val] if isinstance(val, list) else _clean(val)) for k, val in out.items()}
+
+
+def _run(args) -> int:
+    params = state_parameters(args)
+    if args.plot:
+        from pathlib import Path
+
+        suffix = Path(args.plot).suffix.lower()
+        if suffix not in (".png", ".pdf", ".svg"):
+            raise InputError(f"`--plot` must end in .png, .pdf or .svg (got {args.plot!r}).")
+    from workers.states import solve_point
+
+    state = solve_point(**params)
+    summary = point_summary(state)
+    if args.plot and state.psi is not None:
+        from sweep.plot_state import save_state_figure
+
+        save_state_figure(state, args.plot)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        width = max(len(k) for k in summary)
+        for k, v in summary.items():
+            print(f"{k:<{width}}  {v}")
+    return 0 if state.status == 1 else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("point", help="one edge state continued from the onset: numbers, profile, spectrum",
+                       description=__doc__)
+    add_state_arguments(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE", help="draw the Re/Im profile and the spectrum (PNG/PDF/SVG)")
+    p.set_defaults(func=_run)
