@@ -25,8 +25,8 @@ Celest. Mech. 80, 39 (2001)). The chain is written as u'' = -u + g(u, u', t) wit
     g = u - [1 - 2 eps^2 h cos(Omega t)] sin u + eps^2 (K u - (c1 + c2) u) - eps^2 Gamma u',
 
 of relative size O(eps^2) for u = O(eps). The harmonic rotation u'' = -u (with t advancing) is solved
-exactly; the "kick" u' ' = g at frozen (u, t), damping included, is solved exactly too
-(u' <- u' e^{-g tau} + g_0 (1 - e^{-g tau}) / g with g = eps^2 Gamma). SABA_n puts the n kicks at the
+exactly; the "kick" u'' = g at frozen (u, t), damping included, is solved exactly too
+(u' <- u' e^{-c tau} + g (1 - e^{-c tau}) / c with c = eps^2 Gamma). SABA_n puts the n kicks at the
 Gauss-Legendre nodes of each step with the Gauss weights; its error is O(eps^2 dt^(2n) + eps^4 dt^2)
 instead of the O(dt^4) of RK4 with the O(1) fast frequency. That matters here: a phase error delta in
 the fast frequency shifts the slow detuning by 2 delta / eps^2, so at eps = 0.02 a generic fixed-step
@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 DEFAULT_DT = 0.25  # fast time step (the fast period is 2 pi); see tests/benchmarks/bench_kg.py
-DEFAULT_ORDER = 3  # SABA_3: three kicks per step, error O(eps^2 dt^6 + eps^4 dt^2)
+DEFAULT_ORDER = 2  # SABA_2: two kicks per step, error O(eps^2 dt^4 + eps^4 dt^2)
 
 
 class KGParameters:
