@@ -1,5 +1,44 @@
-"""sweep: stability atlases of topological edge solitons in the driven-damped nonlinear SSH lattice."""
+"""sweep: stability atlases of topological edge solitons in the driven-damped nonlinear SSH lattice.
+
+The campaign API is imported lazily (``import sweep`` does not import dask, zarr or xarray)::
+
+    store = sweep.run("examples/quick.toml")   # create or continue the atlas; returns the store path
+    store = sweep.resume("atlas.zarr")          # continue from the spec stored in the atlas
+    ds = sweep.open_atlas("atlas.zarr")         # a plain xarray.Dataset (lazy, dask-backed)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 from workers import __version__
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "run", "resume", "open_atlas"]
+
+if TYPE_CHECKING:  # pragma: no cover
+    import xarray
+
+
+def run(spec_or_path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+        client=None) -> str:
+    """Create or continue the atlas of a spec (a TOML/JSON path, a dict or a spec model); returns the store path."""
+    from sweep.runner import run_campaign
+
+    return run_campaign(spec_or_path, workers=workers, scheduler=scheduler, progress=progress, client=client).store
+
+
+def resume(store, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+           client=None) -> str:
+    """Continue an atlas from the spec stored in it; returns the store path."""
+    from sweep.runner import resume_campaign
+
+    return resume_campaign(store, workers=workers, scheduler=scheduler, progress=progress, client=client).store
+
+
+def open_atlas(store) -> xarray.Dataset:
+    """The atlas as a plain xarray Dataset, read lazily (the same as ``xarray.open_zarr(store)``)."""
+    import xarray as xr
+
+    from sweep.store import store_path
+
+    return xr.open_zarr(str(store_path(store)), consolidated=True)

@@ -1,0 +1,135 @@
+"""The plan: the grid cut into work units, each exactly one zarr chunk of every atlas variable.
+
+A unit is all of omega for a block of ``run.c1_per_unit`` c1 values at one (branch, gamma, h); its chunk
+shape is (1, 1, 1, c1_per_unit, n_omega) in the atlas dimension order (branch, gamma, h, c1, omega); the
+last c1 block may be shorter. Which units are pending is a pure function of the plan and the stored
+``status`` (:func:`unit_states`, :func:`pending_units`): no dask, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from sweep.spec import CampaignSpec, spec_hash
+from workers import status as st
+
+__all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "PENDING", "DONE", "FAILED"]
+
+DIMS = ("branch", "gamma", "h", "c1", "omega")
+
+# the state of a unit, as read from its status chunk
+PENDING = 0  # not committed: no status chunk, or one still holding the fill value somewhere (torn)
+DONE = 1  # committed by the unit itself
+FAILED = 2  # committed as failed by the driver (the task raised or kept killing workers)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One work unit: its indices in unit space (branch, gamma, h, c1 block) and its parameters."""
+
+    index: tuple[int, int, int, int]
+    branch: int
+    gamma: float
+    h: float
+    c1_start: int
+    c1_stop: int
+
+    @property
+    def region(self) -> dict[str, slice]:
+        """The unit's region in the atlas, as integer slices (for ``to_zarr(region=...)``)."""
+        ib, ig, ih, _ = self.index
+        return {"branch": slice(ib, ib + 1), "gamma": slice(ig, ig + 1), "h": slice(ih, ih + 1),
+                "c1": slice(self.c1_start, self.c1_stop)}
+
+    @property
+    def selection(self) -> tuple[slice, ...]:
+        r = self.region
+        return (r["branch"], r["gamma"], r["h"], r["c1"], slice(None))
+
+    @property
+    def name(self) -> str:
+        return "-".join(str(i) for i in self.index)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The units of a spec, in a deterministic order (branch, gamma, h, c1 block: row-major)."""
+
+    spec: CampaignSpec
+    hash: str
+    shape: tuple[int, ...]  # atlas shape (branch, gamma, h, c1, omega)
+    chunks: tuple[int, ...]  # zarr chunk shape
+    unit_shape: tuple[int, int, int, int]  # units along (branch, gamma, h, c1 block)
+
+    @property
+    def n_units(self) -> int:
+        return math.prod(self.unit_shape)
+
+    @property
+    def n_points(self) -> int:
+        return math.prod(self.shape)
+
+    def unit(self, index: Iterable[int]) -> Unit:
+        ib, ig, ih, ic = (int(i) for i in index)
+        axes = self.spec.axes
+        cpu = self.chunks[3]
+        return Unit((ib, ig, ih, ic), int(axes["branch"][ib]), float(axes["gamma"][ig]), float(axes["h"][ih]),
+                    ic * cpu, min((ic + 1) * cpu, self.shape[3]))
+
+    def units(self) -> Iterator[Unit]:
+        for index in np.ndindex(*self.unit_shape):
+            yield self.unit(index)
+
+    def points(self, unit: Unit) -> int:
+        return (unit.c1_stop - unit.c1_start) * self.shape[4]
+
+    def key(self, unit: Unit) -> str:
+        """The deterministic dask task key of a unit (same spec, same unit -> same key)."""
+        return f"sweep-unit-{self.hash[:16]}-{unit.name}"
+
+
+def make_plan(spec: CampaignSpec) -> Plan:
+    shape = spec.shape
+    cpu = spec.run.c1_per_unit
+    chunks = (1, 1, 1, cpu, shape[4])
+    unit_shape = (shape[0], shape[1], shape[2], math.ceil(shape[3] / cpu))
+    return Plan(spec, spec_hash(spec), shape, chunks, unit_shape)
+
+
+def unit_states(plan: Plan, status: np.ndarray) -> np.ndarray:
+    """Per-unit state (PENDING / DONE / FAILED) from the full ``status`` array (fill value 0 = not computed).
+
+    A unit is committed only if every one of its points holds a status other than the fill value; a unit
+    whose points are partly filled (a torn write) is pending. Returns an int8 array of ``plan.unit_shape``.
+    """
+    status = np.asarray(status)
+    if status.shape != plan.shape:
+        raise ValueError(f"status has shape {status.shape}, the plan needs {plan.shape}")
+    nb, ng, nh, nblocks = plan.unit_shape
+    cpu, nc = plan.chunks[3], plan.shape[3]
+    pad = nblocks * cpu - nc
+    s = status
+    if pad:  # pad the last block with a committed value so that it reduces like the others
+        s = np.concatenate([s, np.full(s.shape[:3] + (pad, s.shape[4]), st.OK, dtype=s.dtype)], axis=3)
+    blocks = s.reshape(nb, ng, nh, nblocks, cpu * s.shape[4])
+    committed = (blocks != st.NOT_COMPUTED).all(axis=-1)
+    failed = (blocks == st.FAILED).any(axis=-1)
+    out = np.full(plan.unit_shape, PENDING, dtype=np.int8)
+    out[committed] = DONE
+    out[committed & failed] = FAILED
+    return out
+
+
+def pending_units(plan: Plan, states: np.ndarray, *, retry_failed: bool = False) -> list[Unit]:
+    """The units still to compute, in plan order: not committed, and failed ones if ``retry_failed``."""
+    states = np.asarray(states)
+    if states.shape != plan.unit_shape:
+        raise ValueError(f"unit states have shape {states.shape}, the plan needs {plan.unit_shape}")
+    todo = states == PENDING
+    if retry_failed:
+        todo |= states == FAILED
+    return [plan.unit(index) for index in zip(*np.nonzero(todo))]

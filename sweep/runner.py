@@ -1,0 +1,458 @@
+"""The campaign engine: submit the pending units of a spec to dask.distributed and commit them to the store.
+
+:func:`run_campaign` is the whole job (embedded LocalCluster by default, ``scheduler=ADDRESS`` for an
+existing cluster, or an existing ``client``). :class:`Campaign` is the reusable core, for drivers that
+bring their own client and loop (the HTTP service): ``prepare()`` takes the lock, writes or checks the
+template and scans the status; ``run(client)`` (synchronous client) or ``await arun(client)``
+(asynchronous client) drives a bounded submission window over ``as_completed``; ``close()`` releases the
+lock. Both drivers accept ``stop`` (a ``threading.Event``, ``asyncio.Event`` or a callable: stop
+submitting, let the units in flight finish) and ``on_unit`` (called with a :class:`UnitResult` per
+finished unit).
+
+Failure policy: a unit that raises is retried ``run.retries`` times by distributed; a unit whose workers
+keep dying is given up by distributed after ``distributed.scheduler.allowed-failures`` deaths
+(``KilledWorker``). Either way the driver commits its points as ``status = failed`` and the campaign goes
+on; ``sweep resume --retry-failed`` tries them again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sweep import store as st_store
+from sweep.errors import ClusterError, StoreError
+from sweep.plan import DONE, FAILED, PENDING, Plan, Unit, make_plan, pending_units
+from sweep.spec import CampaignSpec, check_size, load_spec, parse_spec
+from workers import status as st
+
+__all__ = ["UnitResult", "CampaignResult", "Campaign", "run_campaign", "run_unit", "make_local_cluster",
+           "BLAS_ENV"]
+
+BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+PROGRESS_INTERVAL = 2.0  # seconds between updates of the progress file
+
+
+# ---------------------------------------------------------------- the task
+def run_unit(store: str, unit: Unit, params: dict[str, Any], run_id: str | None) -> dict[str, Any]:
+    """The dask task: compute one unit and commit it into its region. Returns a small summary."""
+    from workers.unit import compute_unit
+
+    out = compute_unit(params["omega"], params["c1"], unit.h, unit.gamma, unit.branch, **params["solver"])
+    t0 = time.perf_counter()
+    st_store.write_unit(store, unit, out, run_id)
+    values, counts = np.unique(out["status"], return_counts=True)
+    return {"compute_seconds": float(out["compute_seconds"]), "write_seconds": time.perf_counter() - t0,
+            "statuses": {int(v): int(c) for v, c in zip(values, counts)}}
+
+
+@dataclass
+class UnitResult:
+    unit: Unit
+    points: int
+    failed: bool
+    compute_seconds: float = 0.0
+    write_seconds: float = 0.0
+    statuses: dict[int, int] = field(default_factory=dict)
+    error: str | None = None
+
+
+@dataclass
+class CampaignResult:
+    store: str
+    spec_hash: str
+    units_total: int
+    units_already_done: int
+    units_computed: int = 0
+    units_failed: int = 0
+    points_computed: int = 0
+    compute_seconds: float = 0.0  # sum of the units' own compute times
+    write_seconds: float = 0.0  # sum of the units' store write times
+    wall_seconds: float = 0.0  # first submission to last completion
+    threads: int = 0
+    interrupted: bool = False
+    stopped: bool = False
+    torn_units: int = 0
+    units: list[UnitResult] = field(default_factory=list)
+
+    @property
+    def points_per_second(self) -> float:
+        return self.points_computed / self.wall_seconds if self.wall_seconds > 0 else float("nan")
+
+    @property
+    def overhead(self) -> float:
+        """(wall x threads - sum of compute) / sum of compute: scheduler, store and idle time."""
+        if self.compute_seconds <= 0:
+            return float("nan")
+        return (self.wall_seconds * self.threads - self.compute_seconds) / self.compute_seconds
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _stopped(stop) -> bool:
+    if stop is None:
+        return False
+    if callable(stop) and not hasattr(stop, "is_set"):
+        return bool(stop())
+    return bool(stop.is_set())
+
+
+class Campaign:
+    """One campaign on one store: prepare (lock, template, scan), run on a client, close."""
+
+    def __init__(self, spec: CampaignSpec, *, retry_failed: bool = False, progress: bool = True,
+                 say: Callable[[str], None] | None = _say):
+        self.spec = spec
+        self.plan: Plan = make_plan(spec)
+        self.path = st_store.store_path(spec.run.store)
+        self.retry_failed = retry_failed
+        self.progress = progress
+        self.say = say or (lambda msg: None)
+        self.lock = st_store.StoreLock(self.path)
+        self.pending: list[Unit] = []
+        self.result: CampaignResult | None = None
+        self._params_common = {
+            "omega": spec.axes["omega"],
+            "solver": {"cells": spec.lattice.cells, "c2": spec.lattice.c2, "boundary": spec.lattice.boundary,
+                       "method": spec.solver.method, "tol": spec.solver.tol, "max_iter": spec.solver.max_iter},
+        }
+        self._bar = None
+        self._last_progress = 0.0
+        self._progress_doc: dict[str, Any] = {}
+
+    # ---- preparing and closing (driver side, blocking I/O)
+    def prepare(self) -> Campaign:
+        est = check_size(self.spec)
+        self.say(f"plan: {est}")
+        created_dir = not self.path.exists()
+        try:
+            self.lock.acquire()
+        except Exception:
+            raise
+        try:
+            if self.lock.notice:
+                self.say(self.lock.notice)
+            removed = st_store.remove_partials(self.path)
+            if removed:
+                self.say(f"removed {removed} partial chunk file(s) left by killed writers")
+            created = st_store.create_or_open(self.spec, self.path, self.plan)
+            scan = st_store.scan(self.plan, self.path)
+            for unit in scan.torn:
+                st_store.uncommit(self.path, unit)
+            if scan.torn:
+                self.say(f"found {len(scan.torn)} torn status chunk(s); their units will be recomputed")
+            self.pending = pending_units(self.plan, scan.states, retry_failed=self.retry_failed)
+            done = scan.count(DONE) + (scan.count(FAILED) if not self.retry_failed else 0)
+            self.result = CampaignResult(str(self.path), self.plan.hash, self.plan.n_units, done,
+                                         torn_units=len(scan.torn))
+            n_failed = scan.count(FAILED)
+            what = "created" if created else "reopened"
+            extra = f", {n_failed} failed (retry with --retry-failed)" if n_failed and not self.retry_failed else ""
+            self.say(f"store: {what} {os.fspath(self.path)}: {done} of {self.plan.n_units} units done{extra}, "
+                     f"{len(self.pending)} to compute")
+            self._progress_doc = st_store.read_progress(self.path)
+            self._progress_doc.setdefault("runs", []).append(
+                {"run_id": self.lock.run_id, "started": time.time(), "updated": time.time(), "units": 0,
+                 "points": 0, "state": "running", "pid": os.getpid()})
+            st_store.write_progress(self.path, self._progress_doc)
+        except BaseException:
+            self.lock.release()
+            if created_dir and not any(p.name != st_store.LOCK_NAME for p in self.path.iterdir()):
+                self.path.rmdir()
+            raise
+        return self
+
+    def close(self, state: str = "finished") -> None:
+        if not self.lock.held:
+            return
+        try:
+            self._close_bar()
+            if self._progress_doc.get("runs") and self.result is not None:
+                self._progress_doc["runs"][-1]["state"] = state
+                self._write_progress(time.time())
+            st_store.mark_updated(self.path)
+        finally:
+            self.lock.release()
+
+    def _close_bar(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    # ---- bookkeeping shared by both drivers
+    def _submit_args(self, unit: Unit) -> tuple:
+        params = dict(self._params_common, c1=self.spec.axes["c1"][unit.c1_start:unit.c1_stop])
+        return (run_unit, os.fspath(self.path), unit, params, self.lock.run_id)
+
+    def _window(self, threads: int) -> int:
+        return self.spec.run.window or 2 * max(threads, 1) + 2
+
+    def _start(self, threads: int) -> None:
+        self.result.threads = threads
+        if self.progress and self.pending:
+            from tqdm.auto import tqdm
+
+            total = sum(self.plan.points(u) for u in self.pending)
+            self._bar = tqdm(total=total, unit="pt", desc="points", file=sys.stderr,
+                             smoothing=0.1, mininterval=0.5)
+
+    def _finish(self, unit: Unit, status: str, value: Any, error: BaseException | None,
+                on_unit: Callable | None) -> UnitResult:
+        points = self.plan.points(unit)
+        if status == "finished":
+            res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"])
+            self.result.units_computed += 1
+        else:
+            name = type(error).__name__ if error is not None else status
+            msg = f"{name}: {error}" if error is not None else status
+            msg = msg.splitlines()[0] if msg else name
+            self.say(f"unit {unit.name} (branch={unit.branch}, gamma={unit.gamma:g}, h={unit.h:g}, "
+                     f"c1[{unit.c1_start}:{unit.c1_stop}]) failed: {msg[:300]}; its points are marked failed")
+            try:
+                st_store.write_failed(self.path, unit, self.lock.run_id)
+            except Exception as exc:  # the store itself failed: nothing more to do than tell
+                self.say(f"could not mark unit {unit.name} failed: {exc}")
+            res = UnitResult(unit, points, True, statuses={st.FAILED: points}, error=msg)
+            self.result.units_failed += 1
+        self.result.points_computed += points
+        self.result.compute_seconds += res.compute_seconds
+        self.result.write_seconds += res.write_seconds
+        self.result.units.append(res)
+        if self._bar is not None:
+            self._bar.update(points)
+        now = time.time()
+        if now - self._last_progress > PROGRESS_INTERVAL:
+            self._write_progress(now)
+        if on_unit is not None:
+            on_unit(res)
+        return res
+
+    def _write_progress(self, now: float) -> None:
+        self._last_progress = now
+        run = self._progress_doc["runs"][-1]
+        run.update(updated=now, units=self.result.units_computed + self.result.units_failed,
+                   points=self.result.points_computed, seconds=self.result.wall_seconds or (now - run["started"]))
+        try:
+            st_store.write_progress(self.path, self._progress_doc)
+        except OSError:
+            pass
+
+    # ---- the synchronous driver
+    def run(self, client, *, stop=None, on_unit: Callable | None = None) -> CampaignResult:
+        from distributed import as_completed
+
+        threads = sum(client.nthreads().values())
+        self._start(threads)
+        todo = list(self.pending)
+        todo.reverse()  # pop() from the end: plan order
+        window = self._window(threads)
+        retries = self.spec.run.retries
+        futures: dict[Any, Unit] = {}
+        inflight: dict[Any, Any] = {}
+        t0 = time.perf_counter()
+
+        def submit_one(ac):
+            unit = todo.pop()
+            fut = client.submit(*self._submit_args(unit), key=self.plan.key(unit), retries=retries, pure=False)
+            futures[fut.key] = unit
+            inflight[fut.key] = fut
+            ac.add(fut)
+
+        ac = as_completed([], with_results=False)
+        try:
+            while todo and len(futures) < window and not _stopped(stop):
+                submit_one(ac)
+            for fut in ac:
+                unit = futures.pop(fut.key)
+                inflight.pop(fut.key, None)
+                if fut.status == "finished":
+                    self._finish(unit, "finished", fut.result(), None, on_unit)
+                else:
+                    self._finish(unit, fut.status, None, _exception(fut), on_unit)
+                fut.release()
+                self.result.wall_seconds = time.perf_counter() - t0
+                if _stopped(stop):
+                    self.result.stopped = True
+                    continue
+                while todo and len(futures) < window:
+                    submit_one(ac)
+        except KeyboardInterrupt:
+            self.result.interrupted = True
+            try:
+                client.cancel(list(inflight.values()))
+            except Exception:
+                pass
+            raise
+        finally:
+            self.result.wall_seconds = time.perf_counter() - t0
+            self.result.stopped = self.result.stopped or bool(todo)
+        return self.result
+
+    # ---- the asynchronous driver (a Client(asynchronous=True) on the caller's event loop)
+    async def arun(self, client, *, stop=None, on_unit: Callable | None = None) -> CampaignResult:
+        from distributed import as_completed
+
+        info = client.scheduler_info() if not asyncio.iscoroutinefunction(client.scheduler_info) else \
+            await client.scheduler_info()
+        threads = sum(w["nthreads"] for w in info["workers"].values())
+        self._start(threads)
+        todo = list(reversed(self.pending))
+        window = self._window(threads)
+        futures: dict[Any, Unit] = {}
+        t0 = time.perf_counter()
+        ac = as_completed([], with_results=False)
+
+        def submit_one():
+            unit = todo.pop()
+            fut = client.submit(*self._submit_args(unit), key=self.plan.key(unit), retries=self.spec.run.retries,
+                                pure=False)
+            futures[fut.key] = unit
+            ac.add(fut)
+
+        try:
+            while todo and len(futures) < window and not _stopped(stop):
+                submit_one()
+            async for fut in ac:
+                unit = futures.pop(fut.key)
+                if fut.status == "finished":
+                    value = await fut
+                    await asyncio.to_thread(self._finish, unit, "finished", value, None, on_unit)
+                else:
+                    exc = await fut.exception() if fut.status == "error" else None
+                    await asyncio.to_thread(self._finish, unit, fut.status, None, exc, on_unit)
+                fut.release()
+                if _stopped(stop):
+                    self.result.stopped = True
+                    continue
+                while todo and len(futures) < window:
+                    submit_one()
+        finally:
+            self.result.wall_seconds = time.perf_counter() - t0
+            self.result.stopped = self.result.stopped or bool(todo)
+        return self.result
+
+
+def _exception(fut) -> BaseException | None:
+    try:
+        return fut.exception(timeout=10)
+    except Exception as exc:  # cancelled futures raise here
+        return exc
+
+
+# ---------------------------------------------------------------- clusters
+def make_local_cluster(workers: int | None = None, *, dashboard_address: str = ":8787"):
+    """An embedded LocalCluster: processes, one thread each, one worker per core, BLAS threads 1."""
+    import logging
+
+    from distributed import LocalCluster
+
+    for k, v in BLAS_ENV.items():
+        os.environ.setdefault(k, v)
+    n = workers or os.cpu_count() or 1
+    try:
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=dashboard_address,
+                            silence_logs=logging.ERROR, env=dict(BLAS_ENV))
+    except Exception as exc:
+        raise ClusterError(f"could not start a local dask cluster of {n} workers: {exc}") from exc
+
+
+def _connect(scheduler: str, timeout: float = 20.0):
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout=timeout)
+    except (OSError, TimeoutError) as exc:
+        raise ClusterError(f"could not reach the dask scheduler at {scheduler!r} within {timeout:g} s: {exc}") from None
+
+
+def _resolve(spec_or_path) -> CampaignSpec:
+    if isinstance(spec_or_path, CampaignSpec | dict):
+        return parse_spec(spec_or_path)
+    return load_spec(spec_or_path)
+
+
+def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+                 client=None, stop=None, on_unit: Callable | None = None, retry_failed: bool = False,
+                 dashboard_address: str = ":8787", say: Callable[[str], None] | None = _say) -> CampaignResult:
+    """Create or continue the atlas of a spec and compute every pending unit. Returns the campaign's figures.
+
+    ``client``: an existing (synchronous) distributed Client; ``scheduler``: the address of a running
+    scheduler; otherwise an embedded LocalCluster of ``workers`` processes (default: one per core).
+    Ctrl-C stops cleanly: the units in flight are cancelled, the lock released; resume continues.
+    """
+    spec = _resolve(spec_or_path)
+    if workers is not None and scheduler is not None:
+        from sweep.errors import InputError
+
+        raise InputError("give either `--workers` (embedded cluster) or `--scheduler` (existing cluster), not both")
+    campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say).prepare()
+    state = "finished"
+    cluster = own_client = None
+    try:
+        if not campaign.pending:
+            campaign.say("nothing to compute: the atlas is complete")
+            return campaign.result
+        if client is None:
+            if scheduler is not None:
+                own_client = client = _connect(scheduler)
+            else:
+                from distributed import Client
+
+                cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
+                own_client = client = Client(cluster)
+        link = getattr(client, "dashboard_link", None)
+        campaign.say(f"dashboard: {link}" if link else "dashboard: not available")
+        result = campaign.run(client, stop=stop, on_unit=on_unit)
+        if result.stopped:
+            state = "stopped"
+        _summary(campaign)
+        return result
+    except KeyboardInterrupt:
+        state = "interrupted"
+        campaign.say(f"interrupted; continue with `sweep resume {os.fspath(campaign.path)}`")
+        raise
+    except BaseException:
+        state = "error"
+        raise
+    finally:
+        campaign.close(state)
+        if own_client is not None:
+            try:
+                own_client.close(timeout=10)
+            except Exception:
+                pass
+        if cluster is not None:
+            try:
+                cluster.close(timeout=10)
+            except Exception:
+                pass
+
+
+def _summary(campaign: Campaign) -> None:
+    campaign._close_bar()
+    r = campaign.result
+    rate = f"{r.points_per_second:,.0f} points/s" if r.wall_seconds > 0 else ""
+    campaign.say(f"done: {r.units_computed} units computed, {r.units_failed} failed, {r.points_computed:,} points in "
+                 f"{r.wall_seconds:.1f} s ({rate}); atlas: {os.fspath(campaign.path)}")
+
+
+def resume_campaign(store: str | os.PathLike, **kw) -> CampaignResult:
+    """Continue an atlas from the spec stored in it."""
+    path = st_store.store_path(store)
+    if not Path(path).exists():
+        raise StoreError(f"no atlas at {os.fspath(path)!r}")
+    spec = st_store.read_spec(path)
+    return run_campaign(spec, **kw)
+
+
+__all__ += ["resume_campaign", "PENDING"]

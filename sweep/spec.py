@@ -1,0 +1,382 @@
+"""The campaign spec: a frozen, validated description of one atlas (TOML or JSON).
+
+    [lattice]  cells, c2, boundary
+    [grid]     omega, c1, h, gamma: a strictly increasing list or {start, stop, num}; branch: 1, -1, "both" or a list
+    [solver]   method, tol, max_iter
+    [run]      store, c1_per_unit, retries, max_points, window
+
+Everything is checked at the boundary: :func:`load_spec` / :func:`parse_spec` raise
+:class:`sweep.errors.SpecError` with one line naming the field, the value and what is allowed.
+:func:`spec_hash` identifies the atlas a spec describes: it covers the lattice, the grid, the solver and
+the chunking, not the run-only settings (``store``, ``retries``, ``max_points``, ``window``), so that a
+moved store or a resume with more retries is still the same atlas.
+
+A relative ``run.store`` is relative to the current working directory of the process that runs the spec.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sweep.errors import SpecError
+
+__all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "CampaignSpec", "SizeEstimate",
+           "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
+           "ATLAS_FIELDS", "BYTES_PER_POINT"]
+
+# bytes per grid point on disk, uncompressed: 8 float64 variables, newton_iterations int32, status int8
+BYTES_PER_POINT = 8 * 8 + 4 + 1
+DEFAULT_MAX_POINTS = 100_000_000
+# the parts of a spec that determine the atlas (and its hash)
+ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "run": {"c1_per_unit"}}
+
+_FROZEN = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class Axis(BaseModel):
+    """A grid axis: an explicit strictly increasing list, or ``{start, stop, num}`` (linspace, stop included)."""
+
+    model_config = _FROZEN
+    values: tuple[float, ...] | None = None
+    start: float | None = None
+    stop: float | None = None
+    num: int | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> Axis:
+        if self.values is not None:
+            if not self.values:
+                raise ValueError("must not be empty")
+            for v in self.values:
+                if not math.isfinite(v):
+                    raise ValueError(f"must hold finite numbers (got {v})")
+            if any(b <= a for a, b in zip(self.values, self.values[1:])):
+                raise ValueError("must be strictly increasing")
+        else:
+            for k in ("start", "stop"):
+                if not math.isfinite(getattr(self, k)):
+                    raise ValueError(f"`{k}` must be finite (got {getattr(self, k)})")
+            if self.num < 1:
+                raise ValueError(f"`num` must be at least 1 (got {self.num})")
+            if self.num > 1 and not self.stop > self.start:
+                raise ValueError(f"needs stop > start when num > 1 (got start={self.start}, stop={self.stop})")
+            if self.num == 1 and self.stop != self.start:
+                raise ValueError("with num = 1, start and stop must be equal")
+        return self
+
+    @classmethod
+    def parse(cls, raw: Any) -> Axis:
+        if isinstance(raw, Axis):
+            return raw
+        if isinstance(raw, bool):
+            raise ValueError(f"must be a list of numbers or {{start, stop, num}} (got {raw!r})")
+        if isinstance(raw, int | float):
+            raw = [raw]
+        if isinstance(raw, list | tuple):
+            for v in raw:
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise ValueError(f"must be a list of numbers (got element {v!r})")
+            return cls(values=tuple(float(v) for v in raw))
+        if isinstance(raw, dict):
+            keys = set(raw)
+            if keys != {"start", "stop", "num"}:
+                extra, missing = sorted(keys - {"start", "stop", "num"}), sorted({"start", "stop", "num"} - keys)
+                what = f"unknown keys {extra}" if extra else f"missing keys {missing}"
+                raise ValueError(f"a range needs exactly start, stop, num ({what})")
+            for k in ("start", "stop"):
+                if isinstance(raw[k], bool) or not isinstance(raw[k], int | float):
+                    raise ValueError(f"`{k}` must be a number (got {raw[k]!r})")
+            if isinstance(raw["num"], bool) or not isinstance(raw["num"], int):
+                raise ValueError(f"`num` must be an integer (got {raw['num']!r})")
+            return cls(start=float(raw["start"]), stop=float(raw["stop"]), num=int(raw["num"]))
+        raise ValueError(f"must be a list of numbers or {{start, stop, num}} (got {raw!r})")
+
+    @property
+    def array(self) -> np.ndarray:
+        if self.values is not None:
+            return np.asarray(self.values, dtype=float)
+        return np.linspace(self.start, self.stop, self.num)
+
+    def __len__(self) -> int:
+        return len(self.values) if self.values is not None else self.num
+
+    def to_json(self) -> list[float] | dict[str, Any]:
+        if self.values is not None:
+            return list(self.values)
+        return {"start": self.start, "stop": self.stop, "num": self.num}
+
+
+def _axis(info_name: str, raw: Any) -> Axis:
+    try:
+        return Axis.parse(raw)
+    except ValidationError as exc:  # from the model validator: re-raise its own message
+        raise ValueError(exc.errors()[0]["msg"].removeprefix("Value error, ")) from None
+
+
+class LatticeSpec(BaseModel):
+    model_config = _FROZEN
+    cells: int = Field(50, ge=2, le=100_000)
+    c2: float = Field(1.0, gt=0, allow_inf_nan=False)
+    boundary: Literal["paper", "open"] = "paper"
+
+
+class GridSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    omega: Axis
+    c1: Axis
+    h: Axis
+    gamma: Axis
+    branch: tuple[int, ...] = (1, -1)
+
+    @field_validator("omega", "c1", "h", "gamma", mode="before")
+    @classmethod
+    def _parse_axis(cls, raw: Any, info) -> Axis:
+        return _axis(info.field_name, raw)
+
+    @field_validator("c1")
+    @classmethod
+    def _c1_positive(cls, axis: Axis) -> Axis:
+        if axis.array.min() <= 0:
+            raise ValueError(f"all values must be > 0 (got {axis.array.min():g})")
+        return axis
+
+    @field_validator("gamma")
+    @classmethod
+    def _gamma_nonnegative(cls, axis: Axis) -> Axis:
+        if axis.array.min() < 0:
+            raise ValueError(f"all values must be >= 0 (got {axis.array.min():g})")
+        return axis
+
+    @field_validator("branch", mode="before")
+    @classmethod
+    def _branch(cls, raw: Any) -> tuple[int, ...]:
+        if raw == "both":
+            return (1, -1)
+        if isinstance(raw, int) and not isinstance(raw, bool):
+            raw = [raw]
+        if not isinstance(raw, list | tuple) or not raw:
+            raise ValueError(f"must be 1, -1, \"both\" or a non-empty list of them (got {raw!r})")
+        for v in raw:
+            if isinstance(v, bool) or v not in (1, -1):
+                raise ValueError(f"must be 1, -1, \"both\" or a list of them (got element {v!r})")
+        if len(set(raw)) != len(raw):
+            raise ValueError(f"must not repeat a branch (got {list(raw)})")
+        return tuple(int(v) for v in raw)
+
+
+class SolverSpec(BaseModel):
+    model_config = _FROZEN
+    method: Literal["phase-locked", "general"] = "phase-locked"
+    tol: float = Field(1e-10, gt=0, lt=1, allow_inf_nan=False)
+    max_iter: int = Field(30, ge=1, le=10_000)
+
+
+class RunSpec(BaseModel):
+    model_config = _FROZEN
+    store: str = Field("atlas.zarr", min_length=1)
+    c1_per_unit: int = Field(8, ge=1)
+    retries: int = Field(2, ge=0, le=100)  # re-runs of a unit that raised (worker deaths: allowed-failures)
+    max_points: int = Field(DEFAULT_MAX_POINTS, ge=1)  # refuse larger grids (the estimate is in the message)
+    window: int | None = Field(None, ge=1)  # units in flight at once; default 2 x the cluster's threads + 2
+
+
+class CampaignSpec(BaseModel):
+    """One campaign: the lattice, the grid, the solver and how to run it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    lattice: LatticeSpec = LatticeSpec()
+    grid: GridSpec
+    solver: SolverSpec = SolverSpec()
+    run: RunSpec = RunSpec()
+
+    @model_validator(mode="after")
+    def _chunking(self) -> CampaignSpec:
+        n_c1 = len(self.grid.c1)
+        if self.run.c1_per_unit > n_c1:
+            raise ValueError(f"`run.c1_per_unit`: a unit of {self.run.c1_per_unit} c1 values cannot chunk a c1 axis "
+                             f"of {n_c1} values (allowed: 1 to {n_c1})")
+        chunk_bytes = self.run.c1_per_unit * len(self.grid.omega) * 8
+        if chunk_bytes > 2**31 - 1:
+            raise ValueError(f"`run.c1_per_unit`: a chunk of {self.run.c1_per_unit} x {len(self.grid.omega)} "
+                             f"float64 is {chunk_bytes} bytes, over the 2 GiB a zarr chunk can hold")
+        return self
+
+    # ---- derived
+    @property
+    def axes(self) -> dict[str, np.ndarray]:
+        """Coordinates in atlas dimension order: branch, gamma, h, c1, omega."""
+        g = self.grid
+        return {"branch": np.asarray(g.branch, dtype=np.int8), "gamma": g.gamma.array, "h": g.h.array,
+                "c1": g.c1.array, "omega": g.omega.array}
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(v) for v in self.axes.values())
+
+    def to_json_dict(self) -> dict[str, Any]:
+        d = self.model_dump(mode="json")
+        for name in ("omega", "c1", "h", "gamma"):
+            d["grid"][name] = getattr(self.grid, name).to_json()
+        d["grid"]["branch"] = list(self.grid.branch)
+        return d
+
+    def with_store(self, store: str) -> CampaignSpec:
+        return self.model_copy(update={"run": self.run.model_copy(update={"store": str(store)})})
+
+    def with_run(self, **update: Any) -> CampaignSpec:
+        d = self.to_json_dict()
+        d["run"].update({k: v for k, v in update.items() if v is not None})
+        return parse_spec(d)
+
+
+# ---------------------------------------------------------------- parsing and errors
+def _field(loc: tuple) -> str:
+    parts = [str(p) for p in loc if not (isinstance(p, str) and p.startswith("function-"))]
+    # list indices become [i]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out
+
+
+def _allowed(err: dict) -> str:
+    t, ctx, msg = err["type"], err.get("ctx") or {}, err["msg"]
+    if t == "extra_forbidden":
+        return "is not a known key"
+    if t == "missing":
+        return "is required"
+    if t in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[t]
+        bound = next(iter(ctx.values()))
+        return f"must be {op} {bound}"
+    if t == "literal_error":
+        return f"must be one of {ctx.get('expected')}"
+    if t.startswith("int_") or t == "int_type":
+        return "must be an integer"
+    if t == "finite_number":
+        return "must be a finite number"
+    if t.startswith("float"):
+        return "must be a number"
+    if t.startswith("string") or t == "str_type":
+        return "must be a string"
+    if t in ("model_type", "model_attributes_type", "dict_type"):
+        return "must be a table"
+    if t == "value_error":
+        return msg.removeprefix("Value error, ")
+    return msg[0].lower() + msg[1:]
+
+
+def _format_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    field = _field(err["loc"])
+    what = _allowed(err)
+    shown = err.get("input")
+    got = ""
+    if err["type"] not in ("missing",) and not isinstance(shown, dict) and "(got" not in what:
+        got = f" (got {shown!r})"
+    more = f"; and {len(exc.errors()) - 1} more problem(s)" if len(exc.errors()) > 1 else ""
+    if not field:
+        return f"spec: {what}{got}{more}"
+    if what.startswith("`") and "`" in what[1:]:  # a sub-field named by the validator, e.g. `num`
+        sub, rest = what[1:].split("`", 1)
+        return f"spec: `{field}.{sub}`{rest}{got}{more}"
+    return f"spec: `{field}` {what}{got}{more}"
+
+
+def parse_spec(data: Any) -> CampaignSpec:
+    """A validated spec from a dict (as read from TOML/JSON) or a spec model."""
+    if isinstance(data, CampaignSpec):
+        return data
+    if not isinstance(data, dict):
+        raise SpecError(f"spec: must be a table of [lattice], [grid], [solver], [run] (got {type(data).__name__})")
+    try:
+        return CampaignSpec.model_validate(data)
+    except ValidationError as exc:
+        raise SpecError(_format_error(exc)) from None
+
+
+def load_spec(path: str | Path) -> CampaignSpec:
+    """Read and validate a TOML (``.toml``) or JSON spec file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError(f"spec: cannot read {str(path)!r}: {exc.strerror}") from None
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            data = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise SpecError(f"spec: {path.name} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: "
+                        f"{str(exc).splitlines()[0]}") from None
+    return parse_spec(data)
+
+
+def canonical_json(spec: CampaignSpec, *, atlas_only: bool = False) -> str:
+    """Sorted-key, compact JSON of the spec (``atlas_only``: only the fields that determine the atlas)."""
+    d = spec.to_json_dict()
+    if atlas_only:
+        d = {k: (d[k] if keep is None else {f: d[k][f] for f in sorted(keep)}) for k, keep in ATLAS_FIELDS.items()}
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def spec_hash(spec: CampaignSpec) -> str:
+    """SHA-256 (hex) of the canonical JSON of the atlas-determining fields."""
+    return hashlib.sha256(canonical_json(spec, atlas_only=True).encode()).hexdigest()
+
+
+def spec_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Fields where two JSON spec dicts differ, as ``field: a -> b``."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        name = f"{prefix}.{k}" if prefix else k
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += spec_diff(va, vb, name)
+        elif va != vb:
+            out.append(f"{name}: {json.dumps(va)} -> {json.dumps(vb)}")
+    return out
+
+
+# ---------------------------------------------------------------- size
+class SizeEstimate(BaseModel):
+    points: int
+    units: int
+    bytes: int  # on disk, uncompressed upper bound
+
+    def __str__(self) -> str:
+        return f"{self.points:,} points in {self.units:,} units, at most {_human(self.bytes)} on disk"
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n} B"
+
+
+def estimate_size(spec: CampaignSpec) -> SizeEstimate:
+    nb, ng, nh, nc, no = spec.shape
+    points = nb * ng * nh * nc * no
+    units = nb * ng * nh * math.ceil(nc / spec.run.c1_per_unit)
+    coords = 8 * (nb + ng + nh + nc + no)
+    return SizeEstimate(points=points, units=units, bytes=points * BYTES_PER_POINT + coords)
+
+
+def check_size(spec: CampaignSpec) -> SizeEstimate:
+    """The estimate, or a SpecError if the grid is over ``run.max_points``."""
+    est = estimate_size(spec)
+    if est.points > spec.run.max_points:
+        raise SpecError(f"spec: the grid is too large: {est}; `run.max_points` allows {spec.run.max_points:,} "
+                        f"(raise it in [run] or use a coarser grid)")
+    return est

@@ -1,0 +1,531 @@
+"""The atlas store: a zarr v3 group written through xarray, one chunk per work unit.
+
+Layout and protocol:
+
+- The template (coordinates, every variable's metadata, CF attributes, provenance) is written once, by
+  the driver, from lazy single-chunk dask arrays with the real zarr chunking in ``encoding`` and
+  ``compute=False``: only metadata and coordinates reach the disk. The root attribute
+  ``sweep_template = "complete"`` is set last; a store without it is an interrupted template and is
+  rebuilt (no unit can have run before it is set).
+- A unit writes its own region with integer slices in ``r+`` mode: the data variables first, then
+  ``status``. ``status`` is the commit marker; its fill value 0 means "not computed". Every chunk is
+  stored, also all-NaN ones (``write_empty_chunks=True``), so a missing chunk file means nothing was
+  written. The task checks that its region is exactly one chunk before it writes.
+- The store is opened by plain path: zarr's ``LocalStore`` then writes every chunk to a ``*.partial``
+  file and renames it into place, so a killed writer leaves a partial file, never a torn chunk;
+  :func:`remove_partials` removes those when no writer runs (under the lock).
+- :class:`StoreLock` (``.sweep-lock.json`` in the store): two runs never write one store. A lock left by
+  a dead process on this host is recognised (pid and process start time) and replaced, with a notice.
+- Reopening compares the spec hash and refuses another spec, naming the fields that differ.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import shutil
+import socket
+import subprocess
+import uuid
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sweep.errors import StoreError
+from sweep.plan import DIMS, DONE, FAILED, PENDING, Plan, Unit, make_plan, unit_states
+from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
+from workers import status as st
+from workers.states import VARIABLES
+
+__all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
+           "template_dataset", "create_or_open", "create_template", "read_attrs", "read_spec", "check_spec",
+           "scan", "write_unit", "write_failed", "uncommit", "remove_partials", "verify", "mark_updated",
+           "provenance", "read_progress", "write_progress", "store_path"]
+
+LOCK_NAME = ".sweep-lock.json"
+PROGRESS_NAME = ".sweep-progress.json"
+DATA_VARIABLES = [name for name in VARIABLES if name != "status"]
+
+VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
+    "max_re_lambda": {"long_name": "largest real part of the linearization spectrum", "units": "1"},
+    "leading_imag": {"long_name": "imaginary part of the leading eigenvalue (0 for an exponential instability)",
+                     "units": "1"},
+    "power": {"long_name": "power P = sum |psi_n|^2", "units": "1"},
+    "power_paper": {"long_name": "the paper's analytic approximation of the power (eq:power_edge_approx)",
+                    "units": "1"},
+    "edge_amplitude": {"long_name": "edge amplitude |psi_1|", "units": "1"},
+    "localization": {"long_name": "fraction of the power in the first quarter of the lattice", "units": "1"},
+    "mode_localization": {"long_name": "fraction of the leading eigenmode's norm in the first quarter of the lattice",
+                          "units": "1"},
+    "newton_iterations": {"long_name": "Newton iterations of the last continuation step", "units": "1"},
+    "residual": {"long_name": "max norm of the stationary residual", "units": "1"},
+    "status": {"long_name": "status of the grid point", "units": "1", "flag_values": list(st.FLAG_VALUES),
+               "flag_meanings": st.FLAG_MEANINGS,
+               "comment": "0 (the fill value) means not computed; float variables are NaN where status != ok"},
+}
+COORD_ATTRS: dict[str, dict[str, str]] = {
+    "branch": {"long_name": "phase-locked branch s", "units": "1"},
+    "gamma": {"long_name": "damping Gamma", "units": "1"},
+    "h": {"long_name": "parametric drive amplitude h", "units": "1"},
+    "c1": {"long_name": "intra-cell coupling c1", "units": "1"},
+    "omega": {"long_name": "drive frequency omega", "units": "1"},
+}
+
+
+def store_path(store: str | os.PathLike) -> Path:
+    """A plain local path (zarr writes atomically only to a plain path, not to a ``file://`` URL)."""
+    s = os.fspath(store)
+    if s.startswith("file://"):
+        s = s[len("file://"):]
+    elif "://" in s:
+        raise StoreError(f"store {s!r}: only local paths are supported (atomic chunk writes need a plain path)")
+    return Path(s)
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def _git_revision() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5)
+        return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance() -> dict[str, str]:
+    """Versions, git revision and host of the process writing the store."""
+    import importlib.metadata as md
+
+    from workers import __version__
+
+    out = {"sweep_version": __version__, "sweep_git_revision": _git_revision(), "host": socket.gethostname()}
+    for pkg in ("numpy", "scipy", "dask", "distributed", "zarr", "xarray"):
+        try:
+            out[f"version_{pkg}"] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[f"version_{pkg}"] = "not installed"
+    return out
+
+
+# ---------------------------------------------------------------- the template
+def template_dataset(spec: CampaignSpec, plan: Plan | None = None):
+    """The atlas as lazy arrays (one dask chunk per variable) with the zarr chunking in ``encoding``."""
+    import dask.array as da
+    import xarray as xr
+
+    plan = plan or make_plan(spec)
+    coords = {}
+    for name, values in spec.axes.items():
+        coords[name] = xr.Variable((name,), values, attrs=COORD_ATTRS[name])
+    data_vars = {}
+    for name, dtype in VARIABLES.items():
+        fill = np.nan if np.dtype(dtype).kind == "f" else 0
+        arr = da.full(plan.shape, fill, dtype=dtype, chunks=plan.shape)  # one dask chunk: a one-task graph
+        var = xr.Variable(DIMS, arr, attrs=VARIABLE_ATTRS[name])
+        var.encoding = {"chunks": plan.chunks, "fill_value": fill}
+        data_vars[name] = var
+    lat, sol = spec.lattice, spec.solver
+    attrs = {
+        "title": "stability atlas of topological edge solitons in the driven-damped nonlinear SSH lattice",
+        "Conventions": "CF-1.10",
+        "sweep_spec": canonical_json(spec),
+        "sweep_spec_hash": plan.hash,
+        "lattice_cells": lat.cells, "lattice_c2": lat.c2, "lattice_boundary": lat.boundary,
+        "solver_method": sol.method, "solver_tol": sol.tol, "solver_max_iter": sol.max_iter,
+        "c1_per_unit": spec.run.c1_per_unit,
+        **provenance(),
+        "created": _now(), "updated": _now(),
+    }
+    return xr.Dataset(data_vars, coords=coords, attrs=attrs)
+
+
+def _quiet_zarr():
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
+    warnings.filterwarnings("ignore", message=".*not recognized as a component of a Zarr hierarchy.*")
+    return ctx
+
+
+def create_template(spec: CampaignSpec, path: Path, plan: Plan | None = None) -> None:
+    """Write the template (metadata and coordinates only). The caller holds the store lock."""
+    import zarr
+
+    plan = plan or make_plan(spec)
+    ds = template_dataset(spec, plan)
+    ctx = _quiet_zarr()
+    try:
+        ds.to_zarr(os.fspath(path), mode="a", compute=False, zarr_format=3, consolidated=True,
+                   write_empty_chunks=True)
+        group = zarr.open_group(os.fspath(path), mode="r+")
+        group.attrs["sweep_template"] = "complete"
+        zarr.consolidate_metadata(os.fspath(path))
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def read_attrs(path: Path) -> dict[str, Any]:
+    import zarr
+
+    try:
+        group = zarr.open_group(os.fspath(path), mode="r")
+    except (FileNotFoundError, zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError) as exc:
+        raise StoreError(f"{os.fspath(path)!r} is not a sweep atlas (no zarr group there: {exc})") from None
+    return dict(group.attrs)
+
+
+def read_spec(path: Path) -> CampaignSpec:
+    """The spec stored in an atlas (its ``run.store`` replaced by ``path``)."""
+    attrs = read_attrs(path)
+    if "sweep_spec" not in attrs:
+        raise StoreError(f"{os.fspath(path)!r} is not a sweep atlas (no `sweep_spec` attribute)")
+    return parse_spec(json.loads(attrs["sweep_spec"])).with_store(os.fspath(path))
+
+
+def check_spec(path: Path, spec: CampaignSpec) -> None:
+    """Refuse to continue a store made by another spec, naming what differs."""
+    attrs = read_attrs(path)
+    stored_hash = attrs.get("sweep_spec_hash")
+    if stored_hash == spec_hash(spec):
+        return
+    stored = json.loads(attrs.get("sweep_spec", "{}"))
+    new = json.loads(canonical_json(spec))
+    diffs = [d for d in spec_diff(stored, new)
+             if d.split(":")[0] not in ("run.store", "run.retries", "run.max_points", "run.window")]
+    what = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "") if diffs else \
+        f"hash {stored_hash} != {spec_hash(spec)}"
+    raise StoreError(f"{os.fspath(path)!r} holds an atlas of another spec ({what}); use another `run.store` "
+                     f"or continue it with `sweep resume {os.fspath(path)}`")
+
+
+def _template_complete(path: Path) -> bool:
+    try:
+        return read_attrs(path).get("sweep_template") == "complete"
+    except StoreError:
+        return False
+
+
+def create_or_open(spec: CampaignSpec, path: Path, plan: Plan | None = None) -> bool:
+    """Create the template or check an existing store against ``spec``. Returns True if created.
+
+    The caller holds the lock (so no writer runs): an interrupted template is removed and rewritten.
+    """
+    plan = plan or make_plan(spec)
+    if _template_complete(path):
+        check_spec(path, spec)
+        return False
+    if (path / "zarr.json").exists():  # an interrupted template: nothing was computed into it yet
+        for entry in path.iterdir():
+            if entry.name in (LOCK_NAME, PROGRESS_NAME):
+                continue
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    create_template(spec, path, plan)
+    return True
+
+
+def mark_updated(path: Path) -> None:
+    """Set the ``updated`` attribute (driver only, under the lock) and re-consolidate the metadata."""
+    import zarr
+
+    ctx = _quiet_zarr()
+    try:
+        group = zarr.open_group(os.fspath(path), mode="r+")
+        group.attrs["updated"] = _now()
+        zarr.consolidate_metadata(os.fspath(path))
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+# ---------------------------------------------------------------- the lock
+def _process_start(pid: int) -> float | None:
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        if proc.status() == psutil.STATUS_ZOMBIE:
+            return None
+        return proc.create_time()
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return None
+
+
+@dataclass
+class StoreLock:
+    """An exclusive lock on a store: ``.sweep-lock.json`` created with O_EXCL.
+
+    Holds the pid, the process start time, the host and a run id. The run id is what the tasks check
+    before they commit a unit, so that a task left over from a dead or stopped run never commits into
+    the store once another run holds it.
+    """
+
+    path: Path
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    notice: str = ""  # set when a stale lock was replaced
+    held: bool = False
+
+    @property
+    def file(self) -> Path:
+        return self.path / LOCK_NAME
+
+    def _info(self) -> dict[str, Any]:
+        pid = os.getpid()
+        return {"pid": pid, "host": socket.gethostname(), "process_start": _process_start(pid),
+                "run_id": self.run_id, "since": _now()}
+
+    def acquire(self) -> StoreLock:
+        self.path.mkdir(parents=True, exist_ok=True)
+        for _ in range(3):
+            try:
+                fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                info = read_lock(self.path)
+                reason = stale_reason(info)
+                if reason is None:
+                    raise StoreError(_locked_message(self.path, info)) from None
+                self.notice = (f"note: replaced a stale lock on {os.fspath(self.path)!r}: {reason}; "
+                               f"its uncommitted units will be recomputed")
+                with contextlib.suppress(FileNotFoundError):
+                    self.file.unlink()
+                continue
+            with os.fdopen(fd, "w") as f:
+                json.dump(self._info(), f)
+            self.held = True
+            return self
+        raise StoreError(f"could not lock {os.fspath(self.path)!r}: another process keeps taking the lock")
+
+    def release(self) -> None:
+        if self.held:
+            info = read_lock(self.path)
+            if info.get("run_id") == self.run_id:
+                with contextlib.suppress(FileNotFoundError):
+                    self.file.unlink()
+            self.held = False
+
+    def __enter__(self) -> StoreLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def read_lock(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads((path / LOCK_NAME).read_text() or "{}")
+    except FileNotFoundError:
+        return {}
+    except (json.JSONDecodeError, OSError):
+        return {"corrupt": True}
+
+
+def stale_reason(info: dict[str, Any]) -> str | None:
+    """Why a lock is stale, or None if its owner may still be running."""
+    if not info:
+        return "the lock file vanished"
+    if info.get("corrupt") or "pid" not in info:
+        return "the lock file is unreadable (its writer was killed while writing it)"
+    if info.get("host") != socket.gethostname():
+        return None  # cannot tell from here
+    started = _process_start(int(info["pid"]))
+    if started is None:
+        return f"process {info['pid']} that took it at {info.get('since')} no longer exists"
+    if info.get("process_start") is not None and abs(started - float(info["process_start"])) > 1.0:
+        return f"process {info['pid']} that took it at {info.get('since')} is gone (the pid was reused)"
+    return None
+
+
+def _locked_message(path: Path, info: dict[str, Any]) -> str:
+    where = f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
+    hint = ""
+    if info.get("host") != socket.gethostname():
+        hint = f"; if no run is active there, delete {os.fspath(path / LOCK_NAME)!r}"
+    return (f"{os.fspath(path)!r} is being written by another run ({where}); two runs never write one store"
+            f" (see its progress with `sweep status {os.fspath(path)}`){hint}")
+
+
+def lock_owner(path: Path) -> str | None:
+    """A description of a live lock holder, or None."""
+    info = read_lock(path)
+    if not info or stale_reason(info) is not None:
+        return None
+    return f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
+
+
+def remove_partials(path: Path) -> int:
+    """Delete ``*.partial`` files left by killed writers (call only under the lock, with no writer running)."""
+    n = 0
+    for p in path.rglob("*.partial"):
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+            n += 1
+    return n
+
+
+# ---------------------------------------------------------------- progress (for `sweep status`)
+def read_progress(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads((path / PROGRESS_NAME).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {"runs": []}
+
+
+def write_progress(path: Path, progress: dict[str, Any]) -> None:
+    tmp = path / f"{PROGRESS_NAME}.{uuid.uuid4().hex}.tmp"
+    tmp.write_text(json.dumps(progress))
+    os.replace(tmp, path / PROGRESS_NAME)
+
+
+# ---------------------------------------------------------------- the resume scan
+@dataclass
+class ScanResult:
+    states: np.ndarray  # per unit: PENDING / DONE / FAILED
+    torn: list[Unit]  # units whose status chunk could not be decoded
+    status: np.ndarray | None = None  # the full status array, where readable
+
+    def count(self, state: int) -> int:
+        return int((self.states == state).sum())
+
+
+def _status_array(path: Path):
+    import zarr
+
+    return zarr.open_array(os.fspath(path), path="status", mode="r")
+
+
+def chunk_file(path: Path, variable: str, unit: Unit) -> Path:
+    import zarr
+
+    arr = zarr.open_array(os.fspath(path), path=variable, mode="r")
+    key = arr.metadata.encode_chunk_key((*unit.index, 0))
+    return path / variable / key
+
+
+def scan(plan: Plan, path: Path) -> ScanResult:
+    """Read the status chunks and classify every unit. Undecodable (torn) status chunks count as pending."""
+    arr = _status_array(path)
+    if tuple(arr.shape) != plan.shape or tuple(arr.chunks) != plan.chunks:
+        raise StoreError(f"{os.fspath(path)!r}: `status` has shape {arr.shape} and chunks {arr.chunks}, the spec "
+                         f"needs {plan.shape} and {plan.chunks}")
+    try:
+        status = np.asarray(arr[...])
+        return ScanResult(unit_states(plan, status), [], status)
+    except Exception:  # a chunk does not decode: find which, one unit at a time
+        pass
+    status = np.zeros(plan.shape, dtype=np.int8)
+    torn = []
+    for unit in plan.units():
+        try:
+            status[unit.selection] = arr[unit.selection]
+        except Exception:
+            torn.append(unit)
+    states = unit_states(plan, status)
+    return ScanResult(states, torn, status)
+
+
+def uncommit(path: Path, unit: Unit) -> None:
+    """Delete a unit's status chunk: the unit becomes pending (its data chunks are rewritten by the rerun)."""
+    with contextlib.suppress(FileNotFoundError):
+        chunk_file(path, "status", unit).unlink()
+
+
+def verify(plan: Plan, path: Path) -> list[tuple[Unit, str]]:
+    """Check every committed unit: each variable's chunk exists and decodes, status is all set, NaN where not ok.
+
+    Returns (unit, problem) pairs; an empty list means the store is sound.
+    """
+    import zarr
+
+    result = scan(plan, path)
+    problems: list[tuple[Unit, str]] = [(u, "status chunk does not decode (torn)") for u in result.torn]
+    arrays = {name: zarr.open_array(os.fspath(path), path=name, mode="r") for name in VARIABLES}
+    for index in zip(*np.nonzero(result.states != PENDING)):
+        unit = plan.unit(index)
+        status = result.status[unit.selection]
+        for name, arr in arrays.items():
+            f = path / name / arr.metadata.encode_chunk_key((*unit.index, 0))
+            if not f.exists():
+                problems.append((unit, f"`{name}` chunk is missing"))
+                continue
+            try:
+                values = np.asarray(arr[unit.selection])
+            except Exception as exc:
+                problems.append((unit, f"`{name}` chunk does not decode ({type(exc).__name__})"))
+                continue
+            if values.dtype.kind == "f" and not np.all(np.isnan(values[status != st.OK])):
+                problems.append((unit, f"`{name}` is not NaN where status is not ok"))
+    return problems
+
+
+# ---------------------------------------------------------------- region writes (on the workers)
+def _check_region(arr, unit: Unit) -> None:
+    chunks, shape = tuple(arr.chunks), tuple(arr.shape)
+    sel = unit.selection
+    for axis, s in enumerate(sel[:4]):
+        start, stop = s.start, s.stop
+        if start % chunks[axis] != 0 or stop != min(start + chunks[axis], shape[axis]):
+            raise StoreError(f"unit {unit.name}: region {sel} is not exactly one chunk of {chunks} in shape {shape} "
+                             f"(parallel writes would lose data)")
+    if chunks[4] != shape[4]:
+        raise StoreError(f"unit {unit.name}: the store chunks omega by {chunks[4]}, a unit writes all {shape[4]}")
+
+
+def _check_lock(path: Path, run_id: str | None, unit: Unit) -> None:
+    if run_id is None:
+        return
+    if read_lock(path).get("run_id") != run_id:
+        raise StoreError(f"unit {unit.name}: the run that submitted it no longer holds the lock on "
+                         f"{os.fspath(path)!r}; not committing")
+
+
+def _region_dataset(unit: Unit, arrays: dict[str, np.ndarray], names: list[str]):
+    import xarray as xr
+
+    return xr.Dataset({name: (DIMS, np.asarray(arrays[name], dtype=VARIABLES[name])[None, None, None])
+                       for name in names})
+
+
+def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray], run_id: str | None = None) -> None:
+    """Write one unit's arrays (each (n_c1, n_omega)) into its region: data first, then the status commit."""
+    path = store_path(path)
+    arr = _status_array(path)
+    _check_region(arr, unit)
+    expected = (unit.c1_stop - unit.c1_start, arr.shape[4])
+    for name in VARIABLES:
+        if np.shape(arrays[name]) != expected:
+            raise StoreError(f"unit {unit.name}: `{name}` has shape {np.shape(arrays[name])}, the region is {expected}")
+    _check_lock(path, run_id, unit)
+    # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates)
+    kw = {"region": unit.region, "mode": "r+", "consolidated": True, "zarr_format": 3, "write_empty_chunks": True}
+    _region_dataset(unit, arrays, DATA_VARIABLES).to_zarr(os.fspath(path), **kw)
+    _check_lock(path, run_id, unit)
+    _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
+
+
+def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    out = {}
+    for name, dtype in VARIABLES.items():
+        fill = np.nan if np.dtype(dtype).kind == "f" else 0
+        out[name] = np.full(shape, fill, dtype=dtype)
+    out["status"][:] = st.FAILED
+    return out
+
+
+def write_failed(path: str | os.PathLike, unit: Unit, run_id: str | None = None) -> None:
+    """Commit a unit as failed (the driver does this when its task raised or kept killing workers)."""
+    path = store_path(path)
+    n_omega = _status_array(path).shape[4]
+    write_unit(path, unit, failed_arrays((unit.c1_stop - unit.c1_start, n_omega)), run_id)
+
+
+__all__ += ["lock_owner", "read_lock", "stale_reason", "chunk_file", "failed_arrays", "PENDING", "DONE", "FAILED"]
