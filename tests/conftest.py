@@ -1,0 +1,149 @@
+"""Shared fixtures: small campaign specs, subprocess helpers, free ports, real dask processes."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+SMALL_SPEC = {
+    "lattice": {"cells": 12, "c2": 1.0, "boundary": "paper"},
+    "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": 8}, "c1": {"start": 0.15, "stop": 0.75, "num": 5},
+             "h": [0.05], "gamma": [0.04], "branch": "both"},
+    "solver": {"method": "phase-locked", "tol": 1e-10, "max_iter": 30},
+    "run": {"store": "atlas.zarr", "c1_per_unit": 2},
+}
+
+
+def spec_dict(store: str | os.PathLike, **grid) -> dict:
+    d = copy.deepcopy(SMALL_SPEC)
+    d["run"]["store"] = os.fspath(store)
+    d["grid"].update(grid)
+    return d
+
+
+@pytest.fixture
+def small_spec(tmp_path) -> dict:
+    """A small spec (2 x 1 x 1 x 5 x 8 points, 6 units) whose store is in tmp_path."""
+    return spec_dict(tmp_path / "atlas.zarr")
+
+
+def write_spec(path: Path, spec: dict) -> Path:
+    path.write_text(json.dumps(spec))
+    return path
+
+
+def child_env(**extra) -> dict:
+    env = dict(os.environ, **BLAS_ENV, **extra)
+    env["PYTHONWARNINGS"] = "ignore"
+    return env
+
+
+def sweep_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sweep.cli", *args]
+
+
+def run_sweep(*args: str, cwd=None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(sweep_cmd(*args), cwd=cwd, env=child_env(), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
+    """Every variable of a spec's atlas computed in this process, unit by unit, with no dask and no store."""
+    from sweep.plan import make_plan
+    from sweep.spec import parse_spec
+    from workers.states import VARIABLES
+    from workers.unit import compute_unit
+
+    s = parse_spec(spec)
+    plan = make_plan(s)
+    axes = s.axes
+    out = {name: np.zeros(plan.shape, dtype=dtype) for name, dtype in VARIABLES.items()}
+    for unit in plan.units():
+        arrays = compute_unit(axes["omega"], axes["c1"][unit.c1_start:unit.c1_stop], unit.h, unit.gamma,
+                              unit.branch, cells=s.lattice.cells, c2=s.lattice.c2, boundary=s.lattice.boundary,
+                              method=s.solver.method, tol=s.solver.tol, max_iter=s.solver.max_iter)
+        for name in VARIABLES:
+            out[name][unit.selection] = arrays[name][None, None, None]
+    return out
+
+
+def assert_atlas_equal(ds, reference: dict[str, np.ndarray]) -> None:
+    """Value for value in every variable (NaN equal to NaN)."""
+    for name, ref in reference.items():
+        np.testing.assert_array_equal(ds[name].values, ref, err_msg=f"variable {name}")
+
+
+def kill_tree(proc: subprocess.Popen) -> None:
+    """SIGKILL a process we started and everything in its session (start_new_session=True)."""
+    import psutil
+
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(psutil.NoSuchProcess):
+        for child in psutil.Process(proc.pid).children(recursive=True):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                child.kill()
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=10)
+
+
+def wait_for(predicate, timeout: float, interval: float = 0.1, what: str = "condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture
+def dask_processes(tmp_path):
+    """A real `dask scheduler` and `dask worker` (2 processes, 1 thread each) on 127.0.0.1; yields the address."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = Path(sys.executable).parent / "dask"
+    env = child_env()
+    log = open(tmp_path / "dask.log", "w")
+    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                  "--dashboard-address", "127.0.0.1:0", "--no-show"],
+                                 env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                               "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
+                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                              cwd=tmp_path)
+    try:
+        from distributed import Client
+
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address
+    finally:
+        for proc in (worker, scheduler):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in (worker, scheduler):
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                kill_tree(proc)
+        log.close()

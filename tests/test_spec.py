@@ -1,0 +1,162 @@
+"""The campaign spec: round trips, hash, size estimate, and malformed specs refused at the boundary."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from sweep import cli
+from sweep.errors import SpecError
+from sweep.spec import canonical_json, check_size, estimate_size, load_spec, parse_spec, spec_hash
+from tests.conftest import SMALL_SPEC, run_sweep, write_spec
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "quick.toml"
+
+
+def test_example_toml_round_trips_through_json():
+    spec = load_spec(EXAMPLE)
+    again = parse_spec(json.loads(canonical_json(spec)))
+    assert again == spec
+    assert canonical_json(again) == canonical_json(spec)
+    assert spec_hash(again) == spec_hash(spec)
+    raw = tomllib.loads(EXAMPLE.read_text())
+    assert spec.grid.branch == (1, -1) and raw["grid"]["branch"] == "both"
+    assert spec.shape == (2, 1, 1, 6, 15)
+
+
+def test_toml_and_json_give_the_same_spec(tmp_path):
+    spec = load_spec(EXAMPLE)
+    j = tmp_path / "quick.json"
+    j.write_text(json.dumps(spec.to_json_dict()))
+    assert load_spec(j) == spec
+
+
+def test_hash_covers_the_atlas_not_the_run_settings():
+    base = parse_spec(SMALL_SPEC)
+    d = copy.deepcopy(SMALL_SPEC)
+    d["run"].update(store="elsewhere.zarr", retries=5, max_points=10**6)
+    assert spec_hash(parse_spec(d)) == spec_hash(base)
+    for section, key, value in [("lattice", "cells", 13), ("grid", "h", [0.06]), ("solver", "tol", 1e-9),
+                                ("run", "c1_per_unit", 1)]:
+        d = copy.deepcopy(SMALL_SPEC)
+        d[section][key] = value
+        assert spec_hash(parse_spec(d)) != spec_hash(base), key
+    assert spec_hash(base) == hashlib.sha256(canonical_json(base, atlas_only=True).encode()).hexdigest()
+
+
+def test_list_and_range_axes():
+    d = copy.deepcopy(SMALL_SPEC)
+    d["grid"]["omega"] = [0.1, 0.2, 0.4]
+    d["grid"]["branch"] = -1
+    s = parse_spec(d)
+    assert list(s.axes["omega"]) == [0.1, 0.2, 0.4]
+    assert list(s.axes["branch"]) == [-1]
+    assert s.axes["c1"][0] == 0.15 and s.axes["c1"][-1] == 0.75 and len(s.axes["c1"]) == 5
+
+
+def test_size_estimate_and_limit():
+    s = parse_spec(SMALL_SPEC)
+    est = estimate_size(s)
+    assert est.points == 2 * 5 * 8 and est.units == 2 * 3
+    assert est.bytes >= est.points * 69
+    d = copy.deepcopy(SMALL_SPEC)
+    d["run"]["max_points"] = 79
+    with pytest.raises(SpecError, match=r"80 points in 6 units.*max_points"):
+        check_size(parse_spec(d))
+
+
+def _set(d: dict, dotted: str, value):
+    d = copy.deepcopy(d)
+    keys = dotted.split(".")
+    t = d
+    for k in keys[:-1]:
+        t = t[k]
+    t[keys[-1]] = value
+    return d
+
+
+def _del(d: dict, dotted: str):
+    d = copy.deepcopy(d)
+    keys = dotted.split(".")
+    t = d
+    for k in keys[:-1]:
+        t = t[k]
+    del t[keys[-1]]
+    return d
+
+
+NAN = math.nan
+MALFORMED = [
+    # (id, spec, the field the message must name)
+    ("cells-string", _set(SMALL_SPEC, "lattice.cells", "12"), "lattice.cells"),
+    ("cells-float", _set(SMALL_SPEC, "lattice.cells", 12.5), "lattice.cells"),
+    ("cells-negative", _set(SMALL_SPEC, "lattice.cells", -4), "lattice.cells"),
+    ("c2-nan", _set(SMALL_SPEC, "lattice.c2", NAN), "lattice.c2"),
+    ("boundary-unknown", _set(SMALL_SPEC, "lattice.boundary", "periodic"), "lattice.boundary"),
+    ("c1-zero", _set(SMALL_SPEC, "grid.c1", [0.0, 0.5]), "grid.c1"),
+    ("c1-negative-start", _set(SMALL_SPEC, "grid.c1", {"start": -0.1, "stop": 0.5, "num": 4}), "grid.c1"),
+    ("omega-empty", _set(SMALL_SPEC, "grid.omega", []), "grid.omega"),
+    ("omega-not-increasing", _set(SMALL_SPEC, "grid.omega", [0.1, 0.3, 0.2]), "grid.omega"),
+    ("omega-repeated", _set(SMALL_SPEC, "grid.omega", [0.1, 0.1]), "grid.omega"),
+    ("omega-num-zero", _set(SMALL_SPEC, "grid.omega", {"start": 0, "stop": 1, "num": 0}), "grid.omega.num"),
+    ("omega-stop-below-start", _set(SMALL_SPEC, "grid.omega", {"start": 1, "stop": 0, "num": 3}), "grid.omega"),
+    ("omega-nan", _set(SMALL_SPEC, "grid.omega", [0.1, NAN]), "grid.omega"),
+    ("h-nan-start", _set(SMALL_SPEC, "grid.h", {"start": NAN, "stop": 0.1, "num": 2}), "grid.h.start"),
+    ("gamma-negative", _set(SMALL_SPEC, "grid.gamma", [-0.01]), "grid.gamma"),
+    ("h-string", _set(SMALL_SPEC, "grid.h", "0.05"), "grid.h"),
+    ("branch-two", _set(SMALL_SPEC, "grid.branch", [1, 2]), "grid.branch"),
+    ("branch-repeated", _set(SMALL_SPEC, "grid.branch", [1, 1]), "grid.branch"),
+    ("unknown-key", _set(SMALL_SPEC, "grid.nu", [0.1]), "grid.nu"),
+    ("unknown-section", _set(SMALL_SPEC, "plots", {"x": 1}), "plots"),
+    ("missing-grid-axis", _del(SMALL_SPEC, "grid.c1"), "grid.c1"),
+    ("method-unknown", _set(SMALL_SPEC, "solver.method", "fsolve"), "solver.method"),
+    ("tol-negative", _set(SMALL_SPEC, "solver.tol", -1e-10), "solver.tol"),
+    ("max-iter-bool", _set(SMALL_SPEC, "solver.max_iter", True), "solver.max_iter"),
+    ("c1-per-unit-zero", _set(SMALL_SPEC, "run.c1_per_unit", 0), "run.c1_per_unit"),
+    ("chunking-impossible", _set(SMALL_SPEC, "run.c1_per_unit", 6), "run.c1_per_unit"),
+    ("over-size-limit", _set(SMALL_SPEC, "run.max_points", 10), "run.max_points"),
+]
+
+
+@pytest.mark.parametrize("name,spec,field", MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_malformed_spec_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, name, spec, field):
+    spec = _set(spec, "run.store", str(tmp_path / "atlas.zarr")) if "run" in spec else spec
+    path = write_spec(tmp_path / "spec.json", spec)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code = cli.main(["run", str(path), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert f"`{field}`" in lines[0], lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no store created
+    assert not (tmp_path / "atlas.zarr").exists()
+
+
+def test_malformed_toml_syntax(tmp_path, capsys):
+    path = tmp_path / "spec.toml"
+    path.write_text("[grid\nomega = 1\n")
+    assert cli.main(["run", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not valid TOML" in err[0]
+
+
+def test_bad_spec_does_not_touch_an_existing_store(tmp_path, small_spec):
+    from sweep.store import StoreLock, create_or_open
+
+    good = parse_spec(small_spec)
+    store = Path(good.run.store)
+    with StoreLock(store):
+        create_or_open(good, store)
+    snapshot = {p: p.read_bytes() for p in store.rglob("*") if p.is_file()}
+    bad = _set(small_spec, "grid.c1", [0.5, 0.4])
+    proc = run_sweep("run", str(write_spec(tmp_path / "bad.json", bad)))
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "`grid.c1`" in proc.stderr
+    assert {p: p.read_bytes() for p in store.rglob("*") if p.is_file()} == snapshot

@@ -1,0 +1,181 @@
+"""The atlas store: template, region writes and commit markers, lock, spec check, torn chunks (no dask cluster)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from sweep import store as st_store
+from sweep.errors import StoreError
+from sweep.plan import DONE, FAILED, PENDING, Unit, make_plan
+from sweep.spec import parse_spec, spec_hash
+from tests.conftest import child_env
+from workers import status as st
+from workers.states import VARIABLES
+from workers.unit import compute_unit
+
+
+@pytest.fixture
+def template(small_spec):
+    spec = parse_spec(small_spec)
+    path = Path(spec.run.store)
+    lock = st_store.StoreLock(path).acquire()
+    assert st_store.create_or_open(spec, path) is True
+    yield spec, make_plan(spec), path, lock
+    lock.release()
+
+
+def _compute(spec, unit):
+    ax = spec.axes
+    return compute_unit(ax["omega"], ax["c1"][unit.c1_start:unit.c1_stop], unit.h, unit.gamma, unit.branch,
+                        cells=spec.lattice.cells, c2=spec.lattice.c2)
+
+
+def _chunk_files(path: Path, name: str) -> list[Path]:
+    return sorted(p for p in (path / name).rglob("*") if p.is_file() and p.name != "zarr.json")
+
+
+def test_template_schema_attributes_and_no_data_chunks(template):
+    spec, plan, path, _ = template
+    ds = xr.open_zarr(path)
+    assert tuple(ds["status"].dims) == ("branch", "gamma", "h", "c1", "omega")
+    assert list(ds["branch"].values) == [1, -1]
+    assert set(ds.data_vars) == set(VARIABLES)
+    for name, dtype in VARIABLES.items():
+        assert ds[name].dtype == np.dtype(dtype), name
+        assert ds[name].attrs["long_name"] and ds[name].attrs["units"] == "1", name
+        assert ds[name].encoding["chunks"] == plan.chunks, name
+    assert ds["status"].attrs["flag_values"] == st.FLAG_VALUES
+    assert ds["status"].attrs["flag_meanings"].split() == list(st.FLAGS)
+    assert ds["status"].encoding["fill_value"] == st.NOT_COMPUTED
+    for key in ("sweep_spec", "sweep_spec_hash", "sweep_version", "sweep_git_revision", "version_numpy",
+                "version_scipy", "version_dask", "version_distributed", "version_zarr", "version_xarray", "host",
+                "created", "updated", "lattice_cells", "solver_method"):
+        assert key in ds.attrs, key
+    assert ds.attrs["sweep_spec_hash"] == spec_hash(spec)
+    assert parse_spec(json.loads(ds.attrs["sweep_spec"])) == spec
+    assert (ds["status"].values == st.NOT_COMPUTED).all()
+    assert np.isnan(ds["power"].values).all()
+    for name in VARIABLES:  # the template holds metadata only: not a single data chunk
+        assert _chunk_files(path, name) == [], name
+
+
+def test_unit_write_commits_with_status_last_and_stores_all_nan_chunks(template):
+    spec, plan, path, lock = template
+    unit = plan.unit((0, 0, 0, 0))
+    arrays = _compute(spec, unit)
+    st_store.write_unit(path, unit, arrays, lock.run_id)
+    ds = xr.open_zarr(path)
+    for name in VARIABLES:
+        np.testing.assert_array_equal(ds[name].values[unit.selection][0, 0, 0], arrays[name])
+    scan = st_store.scan(plan, path)
+    assert scan.states[0, 0, 0, 0] == DONE and scan.count(DONE) == 1
+    # a unit of only failed points: all float chunks are NaN and must still be on disk
+    failed = plan.unit((1, 0, 0, 2))
+    st_store.write_failed(path, failed, lock.run_id)
+    for name in VARIABLES:
+        assert st_store.chunk_file(path, name, failed).exists(), name
+    assert st_store.scan(plan, path).states[1, 0, 0, 2] == FAILED
+    assert st_store.verify(plan, path) == []
+
+
+def test_region_must_be_exactly_one_chunk(template):
+    spec, plan, path, lock = template
+    good = plan.unit((0, 0, 0, 1))
+    arrays = _compute(spec, good)
+    shifted = Unit(good.index, good.branch, good.gamma, good.h, 1, 3)  # straddles two chunks
+    with pytest.raises(StoreError, match="not exactly one chunk"):
+        st_store.write_unit(path, shifted, arrays, lock.run_id)
+    half = Unit(good.index, good.branch, good.gamma, good.h, 2, 3)  # part of a chunk
+    with pytest.raises(StoreError, match="not exactly one chunk"):
+        st_store.write_unit(path, half, {k: v[:1] for k, v in arrays.items() if k != "compute_seconds"},
+                            lock.run_id)
+    assert _chunk_files(path, "status") == []
+
+
+def test_a_task_of_a_run_that_lost_the_lock_does_not_commit(template):
+    spec, plan, path, lock = template
+    unit = plan.unit((0, 0, 0, 0))
+    with pytest.raises(StoreError, match="no longer holds the lock"):
+        st_store.write_unit(path, unit, _compute(spec, unit), run_id="another-run")
+    assert st_store.scan(plan, path).states[0, 0, 0, 0] == PENDING
+
+
+def test_second_lock_is_refused_and_a_stale_one_is_replaced(template):
+    spec, plan, path, lock = template
+    with pytest.raises(StoreError, match="being written by another run.*two runs never write one store"):
+        st_store.StoreLock(path).acquire()
+    # a lock left by a process that no longer exists
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(proc.stdout)
+    info = json.loads((path / st_store.LOCK_NAME).read_text())
+    info.update(pid=dead, run_id="dead-run")
+    (path / st_store.LOCK_NAME).write_text(json.dumps(info))
+    assert "no longer exists" in st_store.stale_reason(info)
+    new = st_store.StoreLock(path).acquire()
+    assert "stale lock" in new.notice and str(dead) in new.notice
+    new.release()
+    assert not (path / st_store.LOCK_NAME).exists()
+
+
+def test_reopen_with_another_spec_is_refused_naming_the_field(template, small_spec):
+    spec, plan, path, lock = template
+    other = parse_spec({**small_spec, "lattice": {**small_spec["lattice"], "cells": 14}})
+    with pytest.raises(StoreError, match=r"another spec \(lattice.cells: 12 -> 14\)"):
+        st_store.create_or_open(other, path)
+    moved = spec.with_run(retries=7)  # run-only settings are not the atlas
+    assert st_store.create_or_open(moved, path) is False
+
+
+def test_partial_files_are_removed_and_torn_status_chunks_are_found(template):
+    spec, plan, path, lock = template
+    units = [plan.unit((0, 0, 0, i)) for i in range(3)]
+    for u in units:
+        st_store.write_unit(path, u, _compute(spec, u), lock.run_id)
+    partial = st_store.chunk_file(path, "power", units[0]).with_suffix(".0123abcd.partial")
+    partial.write_bytes(b"half a chunk")
+    assert st_store.remove_partials(path) == 1 and not partial.exists()
+    torn = st_store.chunk_file(path, "status", units[1])
+    torn.write_bytes(torn.read_bytes()[:7])  # a truncated chunk (as a non-atomic writer would leave)
+    st_store.chunk_file(path, "status", units[2]).unlink()  # a deleted one
+    scan = st_store.scan(plan, path)
+    assert [u.name for u in scan.torn] == [units[1].name]
+    assert scan.states[0, 0, 0, 0] == DONE and scan.states[0, 0, 0, 1] == PENDING
+    assert scan.states[0, 0, 0, 2] == PENDING
+    problems = st_store.verify(plan, path)
+    assert [u.name for u, _ in problems] == [units[1].name]
+    # a torn data chunk under a good status: verify finds it too
+    data = st_store.chunk_file(path, "residual", units[0])
+    data.write_bytes(b"\x00garbage")
+    assert any("`residual`" in what for u, what in st_store.verify(plan, path) if u.name == units[0].name)
+
+
+def test_file_url_is_opened_as_a_plain_path(tmp_path):
+    assert st_store.store_path(f"file://{tmp_path}/a.zarr") == tmp_path / "a.zarr"
+    with pytest.raises(StoreError, match="local paths"):
+        st_store.store_path("s3://bucket/a.zarr")
+
+
+def test_xarray_opens_the_atlas_without_this_package(template):
+    spec, plan, path, lock = template
+    unit = plan.unit((1, 0, 0, 1))
+    st_store.write_unit(path, unit, _compute(spec, unit), lock.run_id)
+    code = (
+        "import sys\n"
+        "sys.modules['sweep'] = None; sys.modules['workers'] = None\n"  # importing them would fail
+        "import xarray as xr\n"
+        f"ds = xr.open_zarr({os.fspath(path)!r}).load()\n"
+        "print(int((ds.status.values == 1).sum()), ds.power.dtype, ds.status.dtype, list(ds.dims))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=child_env())
+    assert out.returncode == 0, out.stderr
+    n_ok = int((_compute(spec, unit)["status"] == st.OK).sum())
+    assert out.stdout.split()[0] == str(n_ok)
+    assert "float64 int8" in out.stdout and "['branch', 'gamma', 'h', 'c1', 'omega']" in out.stdout
