@@ -10,6 +10,9 @@ Klein–Gordon chain (eq:nondim), and returns an ``xarray.Dataset`` on the reduc
     psi_real, psi_imag   the complex amplitude (for the chain: demodulated at Omega / 2)
     power(T)             sum_n |psi_n|^2
     deviation(T)         ||psi(T) - psi_stationary||_2, whose growth the summary fits
+    perturbation(T)      chain only (``reference=True``): ||psi(T) - psi_unperturbed(T)||_2, the distance
+                         to the chain started on psi_stationary itself; ``reference_deviation(T)`` is
+                         that run's own distance to psi_stationary
     edge_amplitude(T)    |psi_1|;  localization(T): fraction of the power on the first quarter
     u, du_dt (T, site)   chain only: the raw displacement and velocity at the output times
 
@@ -234,7 +237,9 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
                     bar.reset()
                 ur, vr = kg.initial_condition(psi_s, eps)
                 _, ur, vr, _ = kg.integrate_kg(ur, vr, params, t_end, samples, callback=callback, **kw)
-                extra["perturbation"] = np.linalg.norm(psi - kg.demodulate(ur, vr, t, params), axis=1)
+                psi_ref = kg.demodulate(ur, vr, t, params)
+                extra["perturbation"] = np.linalg.norm(psi - psi_ref, axis=1)
+                extra["reference_deviation"] = np.linalg.norm(psi_ref - psi_s, axis=1)
             attrs.update(eps=eps, t_end=t_end, drive_frequency=params.drive_frequency, detuning=params.delta,
                          carrier_frequency=params.carrier, dt=info["dt"], steps=int(info["steps"]),
                          splitting_order=int(info["order"]), kg_integrator=info["method"],
@@ -276,6 +281,9 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
         data["perturbation"] = (("T",), extra["perturbation"],
                                 {"long_name": "distance ||psi - psi_unperturbed||_2 to the unperturbed chain",
                                  "units": "1"})
+        data["reference_deviation"] = (("T",), extra["reference_deviation"],
+                                       {"long_name": "distance ||psi_unperturbed - psi_stationary||_2 of the "
+                                                     "unperturbed chain", "units": "1"})
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
     return ds
 
@@ -288,9 +296,12 @@ def summary(ds) -> dict:
     start = 0.0 if a["perturb"] == "eigenmode" else 0.2 * float(times[-1])
     ceiling = 0.1 * math.sqrt(a["stationary_power"])
     if "perturbation" in ds:
-        # the growth of the difference to the unperturbed run, while both stay near psi_s
+        # the growth of the difference to the unperturbed run while that run stays within 1 % of psi_s
+        # (it starts O(eps^2) away and drifts off an unstable state; beyond that the linearization about
+        # it is no longer the one about psi_s) and the perturbed run within 10 %
         pert = ds["perturbation"].values.copy()
-        pert[np.maximum.accumulate(dev) > ceiling] = np.inf
+        ref = ds["reference_deviation"].values
+        pert[(np.maximum.accumulate(ref) > 0.1 * ceiling) | (np.maximum.accumulate(dev) > ceiling)] = np.inf
         rate, t0, t1 = fit_growth_rate(times, pert, start=start, ceiling=ceiling)
     else:
         rate, t0, t1 = fit_growth_rate(times, dev, start=start, ceiling=ceiling)
