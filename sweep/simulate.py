@@ -349,6 +349,10 @@ def save_dataset(ds, path) -> None:
                        if importlib.util.find_spec(mod) is not None), "scipy")
         ds.to_netcdf(p, engine=engine)
     elif p.suffix == ".zarr":
-        ds.to_zarr(p, mode="w", consolidated=False)
+        import warnings
+
+        with warnings.catch_warnings():  # zarr 3 warns that consolidated metadata is not in its spec yet
+            warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
+            ds.to_zarr(p, mode="w", consolidated=True)
     else:
         raise InputError(f"`out` must end in .nc (netCDF) or .zarr (got {str(path)!r}).")
