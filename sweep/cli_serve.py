@@ -1,0 +1,335 @@
+"""``sweep serve`` (the campaign service, and ``serve token add | revoke | list``) and its clients:
+``sweep submit``, ``sweep campaigns``, ``sweep watch``, ``sweep cancel``.
+
+The service keeps its state (SQLite, the atlases, its log) in ``--state DIR`` (default ``$SWEEP_STATE``
+or ``./sweep-state``), which must be on a local disk. See docs/service.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from sweep.errors import InputError
+
+__all__ = ["register"]
+
+
+def _state_dir(text: str | None) -> Path:
+    return Path(text or os.environ.get("SWEEP_STATE") or "sweep-state")
+
+
+def _nonnegative(name: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise InputError(f"`{name}` must be a non-negative integer (got {text!r})") from None
+        if value < 0:
+            raise InputError(f"`{name}` must be a non-negative integer (got {value})")
+        return value
+
+    return parse
+
+
+def _positive_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise InputError(f"`{name}` must be a positive number (got {text!r})") from None
+        if not value > 0:
+            raise InputError(f"`{name}` must be a positive number (got {value})")
+        return value
+
+    return parse
+
+
+def _client_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--server", metavar="URL", help="the service (default $SWEEP_SERVER or http://127.0.0.1:8750)")
+    p.add_argument("--token-file", metavar="FILE", help="file holding the bearer token (default $SWEEP_TOKEN, "
+                                                         "or the file named by $SWEEP_TOKEN_FILE)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+def register(subparsers) -> None:
+    from sweep.service.config import ServiceConfig
+
+    d = ServiceConfig(Path("."))
+    p = subparsers.add_parser("serve", help="run the campaign service (HTTP API under /v1)")
+    p.add_argument("--state", metavar="DIR", help="state directory on a local disk (default $SWEEP_STATE or "
+                                                  "./sweep-state)")
+    p.add_argument("--host", default=d.host, help=f"address to bind (default {d.host}; a non-loopback address "
+                                                  f"needs a token)")
+    p.add_argument("--port", type=_nonnegative("--port"), default=d.port, help=f"port (default {d.port})")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running dask scheduler (default: an embedded cluster)")
+    g.add_argument("--workers", type=_nonnegative("--workers"), metavar="N",
+                   help="workers of the embedded LocalCluster (default: one per core)")
+    p.add_argument("--max-running", type=_nonnegative("--max-running"), default=d.max_running,
+                   help=f"campaigns running at once, all users (default {d.max_running}; 0 holds the queue)")
+    p.add_argument("--user-max-queued", type=_nonnegative("--user-max-queued"), default=d.user_max_queued,
+                   help=f"queued campaigns per user (default {d.user_max_queued})")
+    p.add_argument("--user-max-running", type=_nonnegative("--user-max-running"), default=d.user_max_running,
+                   help=f"running campaigns per user (default {d.user_max_running})")
+    p.add_argument("--max-points", type=_nonnegative("--max-points"), default=d.max_points,
+                   help=f"grid points of one campaign (default {d.max_points:,})")
+    p.add_argument("--max-cells", type=_nonnegative("--max-cells"), default=d.max_cells,
+                   help=f"lattice cells of one campaign (default {d.max_cells})")
+    p.add_argument("--max-body-bytes", type=_nonnegative("--max-body-bytes"), default=d.max_body_bytes,
+                   help=f"size of a submitted spec (default {d.max_body_bytes})")
+    p.add_argument("--cancel-timeout", type=_positive_float("--cancel-timeout"), default=d.cancel_timeout,
+                   help=f"seconds the units in flight of a cancelled campaign may take (default {d.cancel_timeout:g})")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(func=_serve)
+    sub = p.add_subparsers(dest="serve_command", metavar="token")
+    t = sub.add_parser("token", help="manage bearer tokens: add | revoke | list")
+    tsub = t.add_subparsers(dest="token_command", metavar="ACTION", required=True)
+    a = tsub.add_parser("add", help="create a token for a user (printed once; only its hash is stored)")
+    a.add_argument("user", metavar="USER")
+    a.add_argument("--admin", action="store_true", help="the user sees and manages every campaign")
+    a.add_argument("--state", metavar="DIR", default=argparse.SUPPRESS)
+    a.set_defaults(func=_token_add)
+    r = tsub.add_parser("revoke", help="revoke a token (by its id) or every token of a user")
+    r.add_argument("which", metavar="USER_OR_ID")
+    r.add_argument("--state", metavar="DIR", default=argparse.SUPPRESS)
+    r.set_defaults(func=_token_revoke)
+    li = tsub.add_parser("list", help="list tokens (ids, users; never the tokens)")
+    li.add_argument("--state", metavar="DIR", default=argparse.SUPPRESS)
+    li.set_defaults(func=_token_list)
+
+    p = subparsers.add_parser("submit", help="submit a campaign spec to a service")
+    p.add_argument("spec", metavar="SPEC", help="campaign spec (.toml or .json)")
+    p.add_argument("--priority", type=int, default=0, help="higher starts first among your campaigns")
+    p.add_argument("--idempotency-key", metavar="KEY", help="resending with the same key never makes a second one")
+    _client_options(p)
+    p.set_defaults(func=_submit)
+
+    p = subparsers.add_parser("campaigns", help="list your campaigns on a service")
+    p.add_argument("--state", choices=["queued", "running", "cancelling", "succeeded", "failed", "cancelled"])
+    _client_options(p)
+    p.set_defaults(func=_campaigns)
+
+    p = subparsers.add_parser("watch", help="a live progress bar of a campaign (from its event stream)")
+    p.add_argument("id", metavar="ID")
+    _client_options(p)
+    p.set_defaults(func=_watch)
+
+    p = subparsers.add_parser("cancel", help="cancel a campaign (running ones finish their units in flight)")
+    p.add_argument("id", metavar="ID")
+    _client_options(p)
+    p.set_defaults(func=_cancel)
+
+
+# ---------------------------------------------------------------- the service
+def _open_db(args):
+    from sweep.service.config import check_local
+    from sweep.service.db import Database
+
+    state = _state_dir(args.state)
+    state.mkdir(parents=True, exist_ok=True)
+    check_local(state)
+    return Database(state / "sweep-service.sqlite")
+
+
+def _token_add(args) -> int:
+    from sweep.service.auth import add_token
+
+    if not args.user.strip() or len(args.user) > 100:
+        raise InputError(f"`USER` must be a non-empty name of at most 100 characters (got {args.user!r})")
+    db = _open_db(args)
+    try:
+        token_id, token = add_token(db, args.user.strip(), args.admin)
+    finally:
+        db.close()
+    print(token)
+    print(f"token {token_id} for {args.user}{' (admin)' if args.admin else ''}; it is shown only now", file=sys.stderr)
+    return 0
+
+
+def _token_revoke(args) -> int:
+    db = _open_db(args)
+    try:
+        n = db.revoke_tokens(args.which)
+    finally:
+        db.close()
+    if not n:
+        raise InputError(f"`USER_OR_ID`: no active token of {args.which!r}")
+    print(f"revoked {n} token(s)", file=sys.stderr)
+    return 0
+
+
+def _token_list(args) -> int:
+    import datetime as dt
+
+    db = _open_db(args)
+    try:
+        rows = db.all_tokens()
+    finally:
+        db.close()
+    for r in rows:
+        when = dt.datetime.fromtimestamp(r["created"], dt.UTC).isoformat(timespec="seconds")
+        state = "revoked" if r["revoked"] else "active"
+        print(f"{r['id']}  {r['user']:<20} {'admin' if r['admin'] else 'user ':<5}  {state:<7}  created {when}")
+    return 0
+
+
+def _serve(args) -> int:
+    if getattr(args, "serve_command", None):
+        return 2
+    from sweep.service.config import ServiceConfig, check_local, is_loopback
+
+    state = _state_dir(args.state).resolve()
+    state.mkdir(parents=True, exist_ok=True)
+    check_local(state)
+    if args.scheduler is None and args.workers == 0:
+        raise InputError("`--workers` must be at least 1 for the embedded cluster")
+    config = ServiceConfig(state_dir=state, host=args.host, port=args.port, scheduler=args.scheduler,
+                           workers=args.workers, max_running=args.max_running, user_max_queued=args.user_max_queued,
+                           user_max_running=args.user_max_running, max_points=args.max_points,
+                           max_cells=args.max_cells, max_body_bytes=args.max_body_bytes,
+                           cancel_timeout=args.cancel_timeout)
+    db = _open_db(args)
+    try:
+        has_tokens = db.has_tokens()
+    finally:
+        db.close()
+    if not is_loopback(args.host) and not has_tokens:
+        raise InputError(f"`--host`: refusing to bind {args.host!r} while no token exists (anyone could submit); "
+                         f"add one with `sweep serve token add USER --state {os.fspath(state)}`")
+    lock = open(state / "service.lock", "w")  # noqa: SIM115 (held for the life of the process)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise InputError(f"`--state`: another `sweep serve` is running on {os.fspath(state)!r}") from None
+    _logging(config, args.log_level)
+    for k, v in {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}.items():
+        os.environ.setdefault(k, v)
+    import uvicorn
+
+    from sweep.service.app import create_app
+
+    if not has_tokens:
+        logging.getLogger("sweep.service").warning("no token exists: the service is open to local users "
+                                                   "(add one with `sweep serve token add USER`)")
+    uvicorn.run(create_app(config), host=args.host, port=args.port, workers=1, log_level=args.log_level,
+                timeout_graceful_shutdown=5, log_config=None, lifespan="on")
+    return 0
+
+
+def _logging(config, level: str) -> None:
+    import distributed  # noqa: F401 (its import configures its loggers; quieten them after it)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    root = logging.getLogger()
+    root.setLevel(level.upper())
+    for handler in (logging.StreamHandler(sys.stderr), logging.FileHandler(config.log_path)):
+        handler.setFormatter(fmt)
+        root.addHandler(handler)
+    for noisy in ("distributed", "tornado", "bokeh"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+# ---------------------------------------------------------------- the clients
+def _client(args):
+    from sweep.service.client import ServiceClient, resolve_server, resolve_token
+
+    return ServiceClient(resolve_server(args.server), resolve_token(args.token_file))
+
+
+def _client_error(exc) -> int:
+    print(f"error: {exc}", file=sys.stderr)
+    return 2 if exc.status in (400, 413, 415, 422) else 1
+
+
+def _submit(args) -> int:
+    from sweep.service.client import ServiceError
+
+    with _client(args) as c:
+        try:
+            camp = c.submit(Path(args.spec), priority=args.priority, idempotency_key=args.idempotency_key)
+        except ServiceError as exc:
+            return _client_error(exc)
+    if args.json:
+        print(json.dumps(camp))
+    else:
+        print(camp["id"])
+        print(f"submitted {camp['id']} ({camp['state']}, {camp['progress']['points_total']:,} points); "
+              f"follow it with `sweep watch {camp['id']}`", file=sys.stderr)
+    return 0
+
+
+def _campaigns(args) -> int:
+    from sweep.service.client import ServiceError
+
+    items, cursor = [], None
+    with _client(args) as c:
+        try:
+            while True:
+                params = {"limit": 200, **({"state": args.state} if args.state else {}),
+                          **({"cursor": cursor} if cursor else {})}
+                page = c.request("GET", "/campaigns", params=params)
+                items += page["items"]
+                cursor = page["next_cursor"]
+                if not cursor:
+                    break
+        except ServiceError as exc:
+            return _client_error(exc)
+    if args.json:
+        print(json.dumps(items))
+        return 0
+    print(f"{'id':<16} {'owner':<12} {'state':<11} {'prio':>4} {'done':>7} {'points':>10}  created")
+    for it in items:
+        p = it["progress"]
+        print(f"{it['id']:<16} {it['owner']:<12} {it['state']:<11} {it['priority']:>4} {p['fraction']:>7.1%} "
+              f"{p['points_total']:>10,}  {it['created'][:19]}")
+    return 0
+
+
+def _watch(args) -> int:
+    from tqdm.auto import tqdm
+
+    from sweep.service.client import ServiceError
+
+    with _client(args) as c:
+        try:
+            camp = c.request("GET", f"/campaigns/{args.id}")
+            prog = camp["progress"]
+            bar = tqdm(total=prog["points_total"], initial=prog["points_done"], unit="pt", desc=args.id,
+                       file=sys.stderr, disable=args.json)
+            state = camp["state"]
+            for event in c.stream_events(args.id):
+                data = event["data"]
+                if "points_done" in data:
+                    bar.n = data["points_done"]
+                    bar.total = data.get("points_total", bar.total)
+                    bar.refresh()
+                if event["type"] == "state":
+                    state = data["state"]
+                    bar.set_postfix_str(state)
+                if args.json:
+                    print(json.dumps(event), flush=True)
+            bar.close()
+        except ServiceError as exc:
+            return _client_error(exc)
+    print(f"{args.id}: {state}", file=sys.stderr)
+    return 0 if state == "succeeded" else 1
+
+
+def _cancel(args) -> int:
+    from sweep.service.client import ServiceError
+
+    with _client(args) as c:
+        try:
+            camp = c.request("POST", f"/campaigns/{args.id}/cancel")
+        except ServiceError as exc:
+            return _client_error(exc)
+    if args.json:
+        print(json.dumps(camp))
+    else:
+        print(f"{camp['id']}: cancel requested ({camp['state']})", file=sys.stderr)
+    return 0

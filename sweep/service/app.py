@@ -1,0 +1,573 @@
+"""The HTTP API of ``sweep serve`` (FastAPI, one uvicorn worker, the asynchronous dask client on its loop).
+
+Every route is under ``/v1``; errors are RFC 9457 problem details (``application/problem+json``) and a
+validation error names each field in ``errors``. Handlers never change a campaign's state: they record
+a request in the database and wake the dispatcher (:mod:`sweep.service.dispatcher`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import platform
+import re
+import secrets
+import shutil
+import time
+import tomllib
+from collections import Counter
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response, Security
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.security import HTTPBearer
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from sweep.errors import SpecError
+from sweep.service import models as m
+from sweep.service.auth import AuthError, User, authenticate
+from sweep.service.config import ServiceConfig
+from sweep.service.db import ACTIVE, TERMINAL, Database
+from sweep.service.dispatcher import Dispatcher, fair_order
+from sweep.spec import CampaignSpec, canonical_json, estimate_size, parse_spec, spec_hash
+
+__all__ = ["create_app", "ProblemError", "API_PREFIX"]
+
+API_PREFIX = "/v1"
+PROBLEM = "application/problem+json"
+TOML_TYPES = ("application/toml", "text/toml", "text/x-toml")
+log = logging.getLogger("sweep.service")
+_bearer = HTTPBearer(auto_error=False, description="a token from `sweep serve token add USER`")
+
+
+class ProblemError(Exception):
+    """An error response as problem details."""
+
+    def __init__(self, status: int, title: str, detail: str, *, kind: str | None = None,
+                 headers: dict[str, str] | None = None, errors: list[dict[str, str]] | None = None, **extra: Any):
+        super().__init__(detail)
+        self.status, self.title, self.detail, self.headers = status, title, detail, headers or {}
+        self.kind = kind or re.sub(r"[^a-z0-9]+", "-", title.lower()).strip("-")
+        self.errors, self.extra = errors, extra
+
+
+def _problem(request: Request, status: int, title: str, detail: str | None, kind: str,
+             errors: list[dict[str, str]] | None = None, headers: dict[str, str] | None = None,
+             **extra: Any) -> JSONResponse:
+    body: dict[str, Any] = {"type": f"https://sweep.invalid/problems/{kind}", "title": title, "status": status,
+                            "detail": detail, "instance": request.url.path}
+    if errors is not None:
+        body["errors"] = errors
+    body.update(extra)
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
+
+
+# ---------------------------------------------------------------- spec validation with field names
+def _loc_name(loc: tuple) -> str:
+    out = ""
+    for p in loc:
+        if isinstance(p, str) and p.startswith("function-"):
+            continue
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out
+
+
+def spec_errors(data: Any) -> list[dict[str, str]]:
+    """Every problem of a spec body, each naming its field (``grid.omega.num``, ``lattice.cells``, ...)."""
+    if not isinstance(data, dict):
+        return [{"field": "body", "message": f"must be a table of [lattice], [grid], [solver], [run] "
+                                             f"(got {type(data).__name__})"}]
+    try:
+        CampaignSpec.model_validate(data)
+    except ValidationError as exc:
+        out = []
+        for err in exc.errors():
+            field = _loc_name(err["loc"])
+            msg = err["msg"].removeprefix("Value error, ")
+            sub = re.match(r"`([^`]+)`:?\s*(.*)", msg)
+            if sub:  # a validator naming the field itself: `num` inside an axis, or `run.c1_per_unit`
+                name = sub.group(1)
+                field = f"{field}.{name}" if field and not name.startswith(field) else name
+                msg = sub.group(2) or msg
+            out.append({"field": field or "body", "message": msg})
+        return out
+    return []
+
+
+def _parse_body(body: bytes, content_type: str) -> Any:
+    kind = content_type.split(";")[0].strip().lower()
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ProblemError(422, "Invalid campaign spec", "the body is not UTF-8 text", kind="spec-invalid",
+                           errors=[{"field": "body", "message": "is not UTF-8 text"}]) from None
+    if kind in TOML_TYPES:
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            msg = str(exc).splitlines()[0]
+            raise ProblemError(422, "Invalid campaign spec", f"the body is not valid TOML: {msg}", kind="spec-invalid",
+                               errors=[{"field": "body", "message": f"is not valid TOML: {msg}"}]) from None
+    if kind in ("application/json", "") or kind.endswith("+json"):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ProblemError(422, "Invalid campaign spec", f"the body is not valid JSON: {exc}", kind="spec-invalid",
+                               errors=[{"field": "body", "message": f"is not valid JSON: {exc}"}]) from None
+    raise ProblemError(415, "Unsupported media type",
+                       f"send the spec as application/json or application/toml (got {kind!r})")
+
+
+# ---------------------------------------------------------------- rows -> models
+def _dt(t: float | None) -> datetime | None:
+    return None if t is None else datetime.fromtimestamp(t, UTC)
+
+
+def campaign_model(row: dict[str, Any]) -> m.Campaign:
+    total = row["points_total"]
+    rate = eta = None
+    if row["state"] in ("running", "cancelling") and row["run_points"] and row["run_started"]:
+        elapsed = time.time() - row["run_started"]
+        if elapsed > 0:
+            rate = row["run_points"] / elapsed
+            eta = max(total - row["points_done"], 0) / rate
+    progress = m.Progress(units_total=row["units_total"], units_done=row["units_done"],
+                          units_failed=row["units_failed"], points_total=total, points_done=row["points_done"],
+                          points_failed=row["points_failed"],
+                          fraction=row["points_done"] / total if total else 0.0, points_per_second=rate,
+                          eta_seconds=eta)
+    base = f"{API_PREFIX}/campaigns/{row['id']}"
+    links = {"self": base, "events": f"{base}/events", "summary": f"{base}/summary", "atlas": f"{base}/atlas",
+             "cancel": f"{base}/cancel", "resubmit": f"{base}/resubmit"}
+    return m.Campaign(id=row["id"], owner=row["owner"], state=row["state"], priority=row["priority"],
+                      spec_hash=row["spec_hash"], spec=json.loads(row["spec_json"]), created=_dt(row["created"]),
+                      updated=_dt(row["updated"]), started=_dt(row["started"]), finished=_dt(row["finished"]),
+                      cancel_requested=bool(row["cancel_requested"]),
+                      resubmit_requested=bool(row["resubmit_requested"]), runs=row["runs"], message=row["message"],
+                      progress=progress, seq=row["last_seq"], links=links)
+
+
+# ---------------------------------------------------------------- authentication
+def current_user(request: Request, _credentials: Annotated[Any, Security(_bearer)] = None) -> User:
+    """The user of the request's bearer token (401 problem details otherwise)."""
+    try:
+        return authenticate(request.app.state.db, request.headers.get("authorization"))
+    except AuthError as exc:
+        raise ProblemError(401, "Unauthorized", str(exc), headers={"WWW-Authenticate": 'Bearer realm="sweep"'}) \
+            from None
+
+
+UserDep = Annotated[User, Depends(current_user)]
+
+
+# ---------------------------------------------------------------- the application
+_ERRORS = {401: {"description": "missing, malformed, wrong or revoked token"},
+           404: {"description": "no such campaign (or not yours)"}}
+
+
+def _responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    text = {400: "bad request", 409: "conflict", 413: "body or campaign over the server's limits",
+            415: "unsupported media type", 422: "validation error (names the field)",
+            429: "over a cap (see Retry-After)"}
+    out: dict[int | str, dict[str, Any]] = {c: {"model": m.Problem, **_ERRORS.get(c, {"description": text.get(c, "")})}
+                                            for c in (401, 422, *codes)}
+    return out
+
+
+def create_app(config: ServiceConfig) -> FastAPI:
+    db_holder: dict[str, Any] = {}
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        config.atlas_dir.mkdir(parents=True, exist_ok=True)
+        db = Database(config.db_path)
+        dispatcher = Dispatcher(config, db)
+        db_holder.update(db=db, dispatcher=dispatcher)
+        app.state.db, app.state.dispatcher = db, dispatcher
+        await dispatcher.start()
+        log.info("serving on http://%s:%d%s (state %s)", config.host, config.port, API_PREFIX, config.state_dir)
+        try:
+            yield
+        finally:
+            await dispatcher.stop()
+            db.close()
+
+    app = FastAPI(title="sweep service", version="1", lifespan=lifespan,
+                  description="Submitted stability-atlas campaigns: a queue over the sweep campaign engine.")
+
+    def db() -> Database:
+        return db_holder["db"]
+
+    def dispatcher() -> Dispatcher:
+        return db_holder["dispatcher"]
+
+    # ---- errors as problem details
+    @app.exception_handler(ProblemError)
+    async def _problem_error(request: Request, exc: ProblemError):
+        return _problem(request, exc.status, exc.title, exc.detail, exc.kind, exc.errors, exc.headers, **exc.extra)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        errors = [{"field": _loc_name(tuple(e["loc"])), "message": e["msg"]} for e in exc.errors()]
+        detail = "; ".join(f"`{e['field']}` {e['message']}" for e in errors[:3])
+        return _problem(request, 422, "Validation error", detail, "validation-error", errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
+        return _problem(request, exc.status_code, title, str(exc.detail), title.lower().replace(" ", "-"),
+                        headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _server_error(request: Request, exc: Exception):
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return _problem(request, 500, "Internal server error", f"{type(exc).__name__}", "internal-error")
+
+    def visible(cid: str, user: User) -> dict[str, Any]:
+        row = db().campaign(cid)
+        if row is None or (row["owner"] != user.name and not user.admin):
+            raise ProblemError(404, "Not found", f"no campaign {cid!r}", kind="not-found")
+        return row
+
+    router = APIRouter(prefix=API_PREFIX)
+
+    # ---- submit
+    @router.post("/campaigns", status_code=201, response_model=m.Campaign, responses=_responses(409, 413, 415, 429),
+                 summary="submit a campaign (spec as JSON or TOML)",
+                 openapi_extra={"requestBody": {"required": True, "content": {
+                     "application/json": {"schema": {"$ref": "#/components/schemas/CampaignSpec"}},
+                     "application/toml": {"schema": {"type": "string"}}}}})
+    async def submit(request: Request, response: Response, user: UserDep,
+                     priority: Annotated[int, Query(ge=-100, le=100, description="higher starts first, per user")] = 0,
+                     idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> m.Campaign:
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > config.max_body_bytes:
+            raise ProblemError(413, "Content too large", f"the body is {length} bytes; the limit is "
+                                                         f"{config.max_body_bytes}", kind="body-too-large")
+        body = bytearray()
+        async for chunk in request.stream():
+            body += chunk
+            if len(body) > config.max_body_bytes:
+                raise ProblemError(413, "Content too large", f"the body is over the limit of {config.max_body_bytes} "
+                                                             f"bytes", kind="body-too-large")
+        data = _parse_body(bytes(body), request.headers.get("content-type", ""))
+        key_hash = hashlib.sha256(b"%d\n" % priority + bytes(body)).hexdigest()
+        replay = _idempotent_replay(user, idempotency_key, key_hash)
+        if replay is not None:
+            response.status_code = 200
+            response.headers["Location"] = f"{API_PREFIX}/campaigns/{replay['id']}"
+            response.headers["Idempotent-Replayed"] = "true"
+            return campaign_model(replay)
+        try:
+            spec = parse_spec(data)
+        except SpecError as exc:
+            raise ProblemError(422, "Invalid campaign spec", str(exc), kind="spec-invalid",
+                               errors=spec_errors(data) or [{"field": "body", "message": str(exc)}]) from None
+        est = estimate_size(spec)
+        limit = min(config.max_points, spec.run.max_points)
+        if est.points > limit:
+            raise ProblemError(413, "Campaign too large", f"the grid has {est.points:,} points; the limit is {limit:,} "
+                               f"({'`run.max_points`' if limit == spec.run.max_points else 'the server'})",
+                               kind="too-many-points", errors=[{"field": "grid", "message": f"{est}"}])
+        if spec.lattice.cells > config.max_cells:
+            raise ProblemError(413, "Campaign too large", f"`lattice.cells` is {spec.lattice.cells}; the server allows "
+                               f"at most {config.max_cells}", kind="too-many-cells",
+                               errors=[{"field": "lattice.cells", "message": f"must be <= {config.max_cells}"}])
+        h = spec_hash(spec)
+        store = config.atlas_dir / f"{h}.zarr"
+        spec = spec.with_store(os.fspath(store))
+        cid = "c_" + secrets.token_hex(6)
+        # from the idempotency check above to the insert there is no await: one step of the event loop, so
+        # concurrent submissions cannot interleave (and the transaction guards against other processes)
+        with db().transaction() as c:
+            other = c.execute(f"SELECT id, owner FROM campaigns WHERE spec_hash = ? AND state IN {ACTIVE}",
+                              (h,)).fetchone()
+            if other is not None:
+                raise ProblemError(409, "Duplicate campaign", f"campaign {other['id']} is already computing this "
+                                   f"spec (atlas {h[:12]}); one spec has one writer", kind="duplicate",
+                                   campaign_id=other["id"])
+            queued = c.execute("SELECT COUNT(*) FROM campaigns WHERE owner = ? AND state = 'queued'",
+                               (user.name,)).fetchone()[0]
+            if queued >= config.user_max_queued:
+                raise ProblemError(429, "Too many queued campaigns", f"{user.name} has {queued} queued campaigns; "
+                                   f"the cap is {config.user_max_queued}", kind="cap",
+                                   headers={"Retry-After": str(config.retry_after)})
+            db().insert_campaign(c, {"id": cid, "owner": user.name, "priority": priority,
+                                     "spec_json": canonical_json(spec), "spec_hash": h, "store": os.fspath(store),
+                                     "units_total": est.units, "points_total": est.points})
+            if idempotency_key is not None:
+                c.execute("INSERT INTO idempotency (owner, key, body_hash, campaign_id, created) "
+                          "VALUES (?, ?, ?, ?, ?)", (user.name, idempotency_key, key_hash, cid, time.time()))
+        log.info("campaign %s submitted by %s (spec %s, %d points)", cid, user.name, h[:12], est.points)
+        dispatcher().wake()
+        await _refresh_counts(cid, spec, store)
+        dispatcher().notify()
+        response.headers["Location"] = f"{API_PREFIX}/campaigns/{cid}"
+        return campaign_model(db().campaign(cid))
+
+    def _idempotent_replay(user: User, key: str | None, key_hash: str) -> dict[str, Any] | None:
+        if key is None:
+            return None
+        row = db().one("SELECT body_hash, campaign_id FROM idempotency WHERE owner = ? AND key = ?", (user.name, key))
+        if row is None:
+            return None
+        if row["body_hash"] != key_hash:
+            raise ProblemError(422, "Idempotency key reused", "this Idempotency-Key was used with another body "
+                               f"(campaign {row['campaign_id']}); use a new key for a new submission",
+                               kind="idempotency-key-reused",
+                               errors=[{"field": "Idempotency-Key", "message": "was used with another body"}])
+        return db().campaign(row["campaign_id"])
+
+    async def _refresh_counts(cid: str, spec: CampaignSpec, store: Path) -> None:
+        """Progress from an atlas left by an earlier campaign of the same spec (cheap: status chunks only)."""
+        if not (store / "zarr.json").exists():
+            return
+        from sweep.service.engine import read_counts
+
+        counts = await asyncio.to_thread(read_counts, spec, store)
+        row = db().campaign(cid)
+        if counts and row is not None and row["state"] == "queued":
+            db().update(cid, **counts)
+
+    # ---- list, get
+    @router.get("/campaigns", response_model=m.CampaignPage, responses=_responses())
+    async def list_campaigns(user: UserDep, state: Annotated[m.State | None, Query()] = None,
+                             owner: Annotated[str | None, Query(max_length=200,
+                                                                description="admins only")] = None,
+                             limit: Annotated[int, Query(ge=1, le=200)] = 50,
+                             cursor: Annotated[str | None, Query(max_length=40, pattern=r"^[0-9]+$")] = None
+                             ) -> m.CampaignPage:
+        where, params = ["number > ?"], [int(cursor) if cursor else 0]
+        if not user.admin:
+            where.append("owner = ?")
+            params.append(user.name)
+        elif owner is not None:
+            where.append("owner = ?")
+            params.append(owner)
+        if state is not None:
+            where.append("state = ?")
+            params.append(state)
+        rows = db().query(f"SELECT * FROM campaigns WHERE {' AND '.join(where)} ORDER BY number LIMIT ?",
+                          (*params, limit + 1))
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return m.CampaignPage(items=[campaign_model(r) for r in rows],
+                              next_cursor=str(rows[-1]["number"]) if more else None)
+
+    @router.get("/campaigns/{cid}", response_model=m.Campaign, responses=_responses(404))
+    async def get_campaign(cid: str, user: UserDep,
+                           wait: Annotated[float, Query(ge=0, le=60, description="long poll: seconds to wait "
+                                                        "for an event after `after_seq`")] = 0,
+                           after_seq: Annotated[int | None, Query(ge=0)] = None) -> m.Campaign:
+        row = visible(cid, user)
+        deadline = time.monotonic() + wait
+        while wait and row["last_seq"] <= (after_seq if after_seq is not None else row["last_seq"]):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            await dispatcher().wait_change(remaining)
+            row = visible(cid, user)
+        return campaign_model(row)
+
+    # ---- requests: cancel, resubmit, delete
+    @router.post("/campaigns/{cid}/cancel", status_code=202, response_model=m.Campaign, responses=_responses(404))
+    async def cancel(cid: str, user: UserDep) -> m.Campaign:
+        row = visible(cid, user)
+        if row["state"] in ("queued", "running") and not row["cancel_requested"]:
+            db().update(cid, ("cancel_requested", {"by": user.name}), cancel_requested=1)
+            dispatcher().wake()
+            dispatcher().notify()
+        return campaign_model(db().campaign(cid))
+
+    @router.post("/campaigns/{cid}/resubmit", status_code=202, response_model=m.Campaign,
+                 responses=_responses(404, 409, 429))
+    async def resubmit(cid: str, user: UserDep,
+                       retry_failed: Annotated[bool, Query(description="compute the failed units again")] = False
+                       ) -> m.Campaign:
+        row = visible(cid, user)
+        with db().transaction() as c:
+            if row["state"] not in TERMINAL or row["resubmit_requested"]:
+                raise ProblemError(409, "Conflict", f"campaign {cid} is {row['state']}; only a finished campaign "
+                                   f"(succeeded, failed, cancelled) can be resubmitted", kind="not-finished")
+            other = c.execute(f"SELECT id FROM campaigns WHERE spec_hash = ? AND id != ? AND state IN {ACTIVE}",
+                              (row["spec_hash"], cid)).fetchone()
+            if other is not None:
+                raise ProblemError(409, "Duplicate campaign", f"campaign {other['id']} is already computing this spec",
+                                   kind="duplicate", campaign_id=other["id"])
+            queued = c.execute("SELECT COUNT(*) FROM campaigns WHERE owner = ? AND state = 'queued'",
+                               (row["owner"],)).fetchone()[0]
+            if queued >= config.user_max_queued:
+                raise ProblemError(429, "Too many queued campaigns", f"the cap is {config.user_max_queued}",
+                                   kind="cap", headers={"Retry-After": str(config.retry_after)})
+            db()._update(c, cid, {"resubmit_requested": 1, "retry_failed": int(retry_failed)})
+            db().append_event(c, cid, "resubmit_requested", {"by": user.name, "retry_failed": retry_failed})
+        dispatcher().wake()
+        dispatcher().notify()
+        return campaign_model(db().campaign(cid))
+
+    @router.delete("/campaigns/{cid}", status_code=204, responses=_responses(404, 409))
+    async def delete(cid: str, user: UserDep,
+                     purge_atlas: Annotated[bool, Query(description="also delete the atlas if no other campaign "
+                                                        "uses it")] = False) -> Response:
+        row = visible(cid, user)
+        if row["state"] not in TERMINAL or row["resubmit_requested"]:
+            raise ProblemError(409, "Conflict", f"campaign {cid} is {row['state']}; cancel it first",
+                               kind="not-finished")
+        db().delete_campaign(cid)
+        if purge_atlas and db().one("SELECT 1 AS x FROM campaigns WHERE spec_hash = ?", (row["spec_hash"],)) is None:
+            await asyncio.to_thread(shutil.rmtree, row["store"], True)
+        log.info("campaign %s deleted by %s", cid, user.name)
+        return Response(status_code=204)
+
+    # ---- events
+    @router.get("/campaigns/{cid}/events", response_model=m.EventPage, responses={
+        **_responses(404), 200: {"description": "a JSON page, or with `Accept: text/event-stream` a live stream "
+                                 "(`id:` is the event number; resume with `Last-Event-ID`)",
+                                 "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
+    async def events(cid: str, request: Request, user: UserDep,
+                     after: Annotated[int, Query(ge=0, description="events after this number")] = 0,
+                     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+                     last_event_id: Annotated[str | None, Header(max_length=20)] = None):
+        row = visible(cid, user)
+        if "text/event-stream" in request.headers.get("accept", ""):
+            start = int(last_event_id) if last_event_id and last_event_id.isdigit() else after
+            return StreamingResponse(_stream(cid, user, start, request), media_type="text/event-stream",
+                                     headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+        evs = db().events(cid, after, limit)
+        last = evs[-1]["seq"] if evs else after
+        finished = row["state"] in TERMINAL and not row["resubmit_requested"] and last >= row["last_seq"]
+        return m.EventPage(campaign_id=cid, events=[m.Event(seq=e["seq"], time=_dt(e["time"]), type=e["type"],
+                                                            data=e["data"]) for e in evs],
+                           last_seq=last, finished=finished)
+
+    async def _stream(cid: str, user: User, last: int, request: Request):
+        yield "retry: 2000\n\n"
+        while True:
+            evs = db().events(cid, last, 500)
+            for e in evs:
+                payload = json.dumps({"seq": e["seq"], "time": e["time"], "type": e["type"], "data": e["data"]})
+                yield f"id: {e['seq']}\nevent: {e['type']}\ndata: {payload}\n\n"
+                last = e["seq"]
+            if evs:
+                continue
+            row = db().campaign(cid)
+            if row is None or (row["state"] in TERMINAL and not row["resubmit_requested"] and last >= row["last_seq"]):
+                yield f"event: end\ndata: {json.dumps({'state': row['state'] if row else 'deleted'})}\n\n"
+                return
+            if await request.is_disconnected():
+                return
+            before = row["last_seq"]
+            await dispatcher().wait_change(15)
+            row = db().campaign(cid)
+            if row is not None and row["last_seq"] == before:
+                yield ": keep-alive\n\n"
+
+    # ---- results
+    @router.get("/campaigns/{cid}/summary", response_model=m.Summary, responses=_responses(404, 409))
+    async def summary(cid: str, user: UserDep,
+                      tol: Annotated[float | None, Query(gt=0, lt=1, description="stability tolerance on max Re lambda "
+                                                  "(default 1e-8, as `sweep show`)")] = None) -> m.Summary:
+        from sweep.queries import STABILITY_TOL
+        from sweep.service.engine import summary_rows
+
+        row = visible(cid, user)
+        store = Path(row["store"])
+        if not (store / "zarr.json").exists():
+            raise ProblemError(409, "No atlas yet", f"campaign {cid} has not created its atlas yet", kind="no-atlas")
+        tol = STABILITY_TOL if tol is None else tol
+        rows = await asyncio.to_thread(summary_rows, store, tol)
+        return m.Summary(campaign_id=cid, tol=tol, rows=rows)
+
+    @router.get("/campaigns/{cid}/atlas", response_model=m.AtlasInfo, responses=_responses(404))
+    async def atlas(cid: str, user: UserDep) -> m.AtlasInfo:
+        from sweep.service.engine import read_counts
+
+        row = visible(cid, user)
+        store = Path(row["store"])
+        spec = parse_spec(json.loads(row["spec_json"]))
+        counts = await asyncio.to_thread(read_counts, spec, store)
+        exists = counts is not None
+        counts = counts or {"units_total": row["units_total"], "units_done": 0, "units_failed": 0,
+                            "points_total": row["points_total"], "points_done": 0, "points_failed": 0}
+        return m.AtlasInfo(campaign_id=cid, path=os.fspath(store), spec_hash=row["spec_hash"], exists=exists,
+                           complete=exists and counts["units_done"] == counts["units_total"],
+                           units={k.removeprefix("units_"): v for k, v in counts.items() if k.startswith("units_")},
+                           points={k.removeprefix("points_"): v for k, v in counts.items() if k.startswith("points_")},
+                           open_with=f"import xarray as xr; ds = xr.open_zarr({os.fspath(store)!r}, consolidated=True)")
+
+    # ---- the queue and the service
+    @router.get("/queue", response_model=m.Queue, responses=_responses())
+    async def queue(user: UserDep) -> m.Queue:
+        def entry(r: dict[str, Any], position: int | None = None) -> m.QueueEntry:
+            mine = user.admin or r["owner"] == user.name
+            return m.QueueEntry(id=r["id"] if mine else None, owner=r["owner"] if mine else None, state=r["state"],
+                                priority=r["priority"], position=position)
+
+        running = db().query("SELECT id, owner, state, priority, number FROM campaigns WHERE state IN "
+                             "('running', 'cancelling') ORDER BY number")
+        queued = db().query("SELECT id, owner, state, priority, number FROM campaigns WHERE state = 'queued'")
+        order = fair_order(queued, Counter(r["owner"] for r in running))
+        caps = m.Caps(max_running=config.max_running, user_max_queued=config.user_max_queued,
+                      user_max_running=config.user_max_running, max_points=config.max_points,
+                      max_cells=config.max_cells, max_body_bytes=config.max_body_bytes)
+        return m.Queue(running=[entry(r) for r in running], queued=[entry(r, i) for i, r in enumerate(order)],
+                       caps=caps, scheduler_connected=dispatcher().connected)
+
+    @router.get("/health", response_model=m.Health, summary="service and scheduler health (no token needed)")
+    async def health() -> m.Health:
+        h = dict(dispatcher().health)
+        h["lost_since"] = _dt(h["lost_since"])
+        h["connected"] = dispatcher().connected
+        counts = {r["state"]: r["n"] for r in db().query("SELECT state, COUNT(*) AS n FROM campaigns GROUP BY state")}
+        return m.Health(status="ok" if h["connected"] else "degraded", scheduler=m.SchedulerHealth(**h),
+                        database="ok", campaigns=counts)
+
+    @router.get("/version", response_model=m.Version, summary="versions (no token needed)")
+    async def version() -> m.Version:
+        import importlib.metadata as md
+
+        from workers import __version__
+
+        pkgs = {}
+        for name in ("numpy", "scipy", "dask", "distributed", "zarr", "xarray", "fastapi", "uvicorn", "pydantic"):
+            with contextlib.suppress(md.PackageNotFoundError):
+                pkgs[name] = md.version(name)
+        return m.Version(sweep=__version__, api="v1", python=platform.python_version(), packages=pkgs)
+
+    app.include_router(router)
+    app.openapi = lambda: _openapi(app)
+    return app
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """The generated schema, with the spec's own pydantic schema as the request body and problem+json errors."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    spec_schema = CampaignSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+    for name, sub in spec_schema.pop("$defs", {}).items():
+        comps[name] = sub
+    comps["CampaignSpec"] = spec_schema
+    problem_ref = {"schema": {"$ref": "#/components/schemas/Problem"}}
+    for path in schema.get("paths", {}).values():
+        for op in path.values():
+            for code, resp in op.get("responses", {}).items():
+                if code.isdigit() and int(code) >= 400:
+                    resp["content"] = {PROBLEM: problem_ref}
+                    if code == "429":
+                        resp["headers"] = {"Retry-After": {"schema": {"type": "integer"},
+                                                           "description": "seconds"}}
+    for unused in ("HTTPValidationError", "ValidationError"):
+        comps.pop(unused, None)
+    app.openapi_schema = schema
+    return schema

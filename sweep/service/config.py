@@ -1,0 +1,81 @@
+"""The service settings: where the state lives, the limits and caps, the timeouts."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from sweep.errors import InputError
+
+__all__ = ["ServiceConfig", "NETWORK_FILESYSTEMS", "filesystem_type", "check_local", "is_loopback"]
+
+# file systems on which SQLite's locking and fsync cannot be trusted
+NETWORK_FILESYSTEMS = {"nfs", "nfs4", "cifs", "smb3", "smbfs", "lustre", "gpfs", "beegfs", "ceph", "glusterfs",
+                       "fuse.sshfs", "fuse.glusterfs", "afs", "9p", "fuse.s3fs", "fuse.gcsfuse", "wekafs", "panfs"}
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    state_dir: Path
+    host: str = "127.0.0.1"
+    port: int = 8750
+    scheduler: str | None = None  # a dask scheduler address; None: an embedded LocalCluster
+    workers: int | None = None  # workers of the embedded cluster (default: one per core)
+    max_running: int = 2  # campaigns running at once, all users (0 holds the queue)
+    user_max_queued: int = 10  # queued campaigns per user
+    user_max_running: int = 1  # running campaigns per user
+    max_body_bytes: int = 256 * 1024  # a submitted spec
+    max_points: int = 10_000_000  # grid points of one campaign
+    max_cells: int = 5_000  # lattice cells of one campaign
+    cancel_timeout: float = 60.0  # seconds the units in flight of a cancelled campaign may take
+    retry_after: int = 30  # seconds, in the Retry-After of a 429
+    heartbeat: float = 2.0  # seconds between scheduler heartbeats
+
+    @property
+    def db_path(self) -> Path:
+        return self.state_dir / "sweep-service.sqlite"
+
+    @property
+    def atlas_dir(self) -> Path:
+        return self.state_dir / "atlases"
+
+    @property
+    def log_path(self) -> Path:
+        return self.state_dir / "service.log"
+
+
+def filesystem_type(path: Path) -> str | None:
+    """The type of the file system holding ``path`` (from /proc/mounts; None where unknown)."""
+    try:
+        mounts = Path("/proc/mounts").read_text().splitlines()
+    except OSError:
+        return None
+    target = os.path.realpath(path)
+    best, fstype = "", None
+    for line in mounts:
+        parts = line.split()
+        if len(parts) < 3:
+            continue
+        mount = parts[1].replace("\\040", " ")
+        if (target == mount or target.startswith(mount.rstrip("/") + "/")) and len(mount) >= len(best):
+            best, fstype = mount, parts[2]
+    return fstype
+
+
+def check_local(path: Path) -> None:
+    """Refuse a state directory on a network file system (SQLite locking and fsync are unreliable there)."""
+    fstype = filesystem_type(path)
+    if fstype is not None and fstype.lower() in NETWORK_FILESYSTEMS:
+        raise InputError(f"`--state`: {os.fspath(path)!r} is on a network file system ({fstype}); the service "
+                         f"state (SQLite) must be on a local disk")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -1,0 +1,330 @@
+"""The scheduler loop: the one thing in the service that changes campaign states.
+
+HTTP handlers only record requests (a new campaign row in ``queued``, ``cancel_requested``,
+``resubmit_requested``) and :meth:`Dispatcher.wake` the loop. The loop, on every wake and at least once a
+second:
+
+1. settles the runs that ended: all units committed -> ``succeeded`` (failed points do not fail a
+   campaign); stopped by a cancel -> ``cancelled``; the scheduler was lost or the service is stopping ->
+   back to ``queued`` (never ``failed``); an error of the store itself -> ``failed`` with its message;
+2. applies the requests: cancel of a queued campaign -> ``cancelled``, of a running one -> ``cancelling``
+   (the run stops submitting and lets its units in flight finish, within the cancel timeout);
+   resubmit of a terminal one -> ``queued`` (its run computes only what the atlas is missing);
+3. starts queued campaigns while the scheduler is connected, up to the global cap on running
+   campaigns and each user's cap, in fair-share order (:func:`fair_order`).
+
+A second task keeps the dask client: it connects (an embedded LocalCluster by default), checks the
+client's status and a heartbeat, and on a loss aborts the runs (their campaigns go back to the queue)
+and reconnects with exponential backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sweep.service.config import ServiceConfig
+from sweep.service.db import TERMINAL, Database
+from sweep.service.engine import RunOutcome, drive
+from sweep.spec import parse_spec
+
+__all__ = ["Dispatcher", "fair_order"]
+
+log = logging.getLogger("sweep.service")
+
+
+def fair_order(queued: Iterable[dict[str, Any]], running_per_user: dict[str, int],
+               user_max_running: int | None = None) -> list[dict[str, Any]]:
+    """The order in which queued campaigns start: fair share across users, priority within a user.
+
+    ``queued``: rows with ``owner``, ``priority``, ``number`` (submission order). Each step takes the user
+    with the fewest running (and already picked) campaigns, ties going to the user whose next campaign
+    was submitted first; within a user, the highest priority first, then the oldest. Users at
+    ``user_max_running`` are skipped. A pure function (no I/O).
+    """
+    heads: dict[str, list[dict[str, Any]]] = {}
+    for row in sorted(queued, key=lambda r: (-r["priority"], r["number"])):
+        heads.setdefault(row["owner"], []).append(row)
+    load = Counter(running_per_user)
+    out = []
+    while heads:
+        eligible = [u for u in heads if user_max_running is None or load[u] < user_max_running]
+        if not eligible:
+            break
+        user = min(eligible, key=lambda u: (load[u], heads[u][0]["number"]))
+        out.append(heads[user].pop(0))
+        load[user] += 1
+        if not heads[user]:
+            del heads[user]
+    return out
+
+
+@dataclass
+class Run:
+    task: asyncio.Task
+    stop: asyncio.Event = field(default_factory=asyncio.Event)
+    abort: asyncio.Event = field(default_factory=asyncio.Event)
+    reason: str = ""
+
+
+class Dispatcher:
+    def __init__(self, config: ServiceConfig, db: Database):
+        self.config = config
+        self.db = db
+        self.client = None
+        self.cluster = None
+        self.runs: dict[str, Run] = {}
+        self.closing = False
+        self._wake = asyncio.Event()
+        self._waiters: set[asyncio.Future] = set()
+        self._tasks: list[asyncio.Task] = []
+        self.health: dict[str, Any] = {"connected": False, "address": config.scheduler, "embedded":
+                                       config.scheduler is None, "workers": 0, "threads": 0, "lost_since": None,
+                                       "reconnects": 0, "last_error": None}
+
+    # ---------------------------------------------------------------- wake-ups and change notices
+    def wake(self) -> None:
+        self._wake.set()
+
+    def notify(self) -> None:
+        """Tell long polls and event streams that something changed (call after a DB write)."""
+        for fut in self._waiters:
+            if not fut.done():
+                fut.set_result(None)
+        self._waiters.clear()
+
+    async def wait_change(self, timeout: float) -> None:
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.add(fut)
+        try:
+            await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            pass
+        finally:
+            self._waiters.discard(fut)
+
+    def _set_state(self, cid: str, state: str, event: dict[str, Any] | None = None, **fields: Any) -> None:
+        self.db.set_state(cid, state, event, **fields)
+        log.info("campaign %s: %s%s", cid, state, f" ({event['reason']})" if event and event.get("reason") else "")
+        self.notify()
+
+    # ---------------------------------------------------------------- life cycle
+    async def start(self) -> None:
+        self.recover()
+        self._tasks = [asyncio.create_task(self._keep_client(), name="sweep-client"),
+                       asyncio.create_task(self._loop(), name="sweep-dispatcher")]
+
+    def recover(self) -> None:
+        """After a restart: runs that were in progress go back to the queue (their atlases keep what they did)."""
+        for row in self.db.query("SELECT id, state, cancel_requested FROM campaigns WHERE state IN "
+                                 "('running', 'cancelling')"):
+            if row["state"] == "cancelling" or row["cancel_requested"]:
+                self._set_state(row["id"], "cancelled", {"reason": "cancel requested before the service restarted"},
+                                cancel_requested=0)
+            else:
+                self._set_state(row["id"], "queued", {"reason": "the service restarted; resuming from the atlas"})
+
+    async def stop(self) -> None:
+        self.closing = True
+        for run in self.runs.values():
+            run.reason = "the service stopped"
+            run.abort.set()
+        if self.runs:
+            await asyncio.wait([r.task for r in self.runs.values()], timeout=20)
+        self.tick()
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(BaseException):
+                await task
+        await self._drop_client()
+        if self.cluster is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(self.cluster.close, 10)
+            self.cluster = None
+
+    # ---------------------------------------------------------------- the dask client
+    async def _connect(self) -> None:
+        from distributed import Client
+
+        if self.config.scheduler is None and self.cluster is None:
+            from sweep.runner import make_local_cluster
+
+            self.cluster = await asyncio.to_thread(make_local_cluster, self.config.workers,
+                                                   dashboard_address="127.0.0.1:0")
+        address = self.config.scheduler or self.cluster.scheduler_address
+        self.health["address"] = address
+        self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False),
+                                             15)
+        await self._heartbeat()
+
+    async def _heartbeat(self) -> None:
+        info = await asyncio.wait_for(self.client.scheduler.identity(n_workers=-1), 10)
+        workers = info.get("workers", {})
+        self.health.update(connected=True, workers=len(workers),
+                           threads=sum(w.get("nthreads", 0) for w in workers.values()), lost_since=None)
+
+    async def _drop_client(self) -> None:
+        client, self.client = self.client, None
+        if client is not None:
+            with contextlib.suppress(BaseException):
+                await asyncio.wait_for(client.close(timeout=5), 10)
+
+    async def _lost(self, why: str) -> None:
+        log.warning("lost the dask scheduler at %s: %s; running campaigns go back to the queue",
+                    self.health["address"], why)
+        self.health.update(connected=False, lost_since=self.health["lost_since"] or time.time(), last_error=why)
+        for run in self.runs.values():
+            run.reason = f"the dask scheduler was lost ({why})"
+            run.abort.set()
+        await self._drop_client()
+        self.wake()
+
+    async def _keep_client(self) -> None:
+        backoff, last_beat = 0.5, 0.0
+        while not self.closing:
+            if self.client is None:
+                try:
+                    await self._connect()
+                except Exception as exc:
+                    await self._drop_client()
+                    self.health.update(connected=False, last_error=f"{type(exc).__name__}: {exc}"[:300],
+                                       lost_since=self.health["lost_since"] or time.time())
+                    await asyncio.sleep(backoff)
+                    backoff = min(backoff * 2, 10.0)
+                    continue
+                if self.health["reconnects"] or self.health["last_error"]:
+                    log.info("connected to the dask scheduler at %s", self.health["address"])
+                self.health["reconnects"] += 1
+                backoff, last_beat = 0.5, time.monotonic()
+                self.wake()
+            if self.client.status != "running":
+                await self._lost(f"client status {self.client.status}")
+                continue
+            if time.monotonic() - last_beat > self.config.heartbeat:
+                last_beat = time.monotonic()
+                try:
+                    await self._heartbeat()
+                except Exception as exc:
+                    await self._lost(f"no heartbeat: {type(exc).__name__}: {exc}"[:300])
+                    continue
+            await asyncio.sleep(0.25)
+
+    @property
+    def connected(self) -> bool:
+        return self.client is not None and self.client.status == "running" and bool(self.health["connected"])
+
+    # ---------------------------------------------------------------- the loop
+    async def _loop(self) -> None:
+        while not self.closing:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), 1.0)
+            self._wake.clear()
+            try:
+                self.tick()
+            except Exception:
+                log.exception("dispatcher tick failed")
+
+    def tick(self) -> None:
+        for cid, run in list(self.runs.items()):
+            if run.task.done():
+                del self.runs[cid]
+                self._settle(cid, run)
+        for row in self.db.query("SELECT id, state FROM campaigns WHERE cancel_requested = 1 "
+                                 "AND state IN ('queued', 'running')"):
+            if row["state"] == "queued":
+                self._set_state(row["id"], "cancelled", {"reason": "cancelled while queued"}, cancel_requested=0)
+            elif row["id"] in self.runs:
+                self._set_state(row["id"], "cancelling", {"reason": "cancel requested; the units in flight finish",
+                                                          "timeout": self.config.cancel_timeout})
+                self.runs[row["id"]].stop.set()
+        for row in self.db.query("SELECT id, state, retry_failed FROM campaigns WHERE resubmit_requested = 1"):
+            if row["state"] in TERMINAL:
+                self._set_state(row["id"], "queued",
+                                {"reason": "resubmitted", "retry_failed": bool(row["retry_failed"])},
+                                resubmit_requested=0, finished=None, message=None, cancel_requested=0)
+            else:
+                self.db.update(row["id"], resubmit_requested=0)
+        if not self.closing and self.connected:
+            self._start_queued()
+
+    def _settle(self, cid: str, run: Run) -> None:
+        row = self.db.campaign(cid)
+        if row is None:
+            return
+        cancelling = row["state"] == "cancelling" or bool(row["cancel_requested"])
+        if run.task.cancelled():
+            outcome, error = RunOutcome("lost", "the run was interrupted"), None
+        else:
+            error = run.task.exception()
+            outcome = None if error is not None else run.task.result()
+        if error is not None:
+            log.error("campaign %s: run failed: %s: %s", cid, type(error).__name__, error)
+            self._set_state(cid, "failed", {"reason": f"{type(error).__name__}: {error}"[:500]},
+                            message=f"{type(error).__name__}: {error}"[:500], cancel_requested=0)
+        elif outcome.kind == "complete":
+            self._set_state(cid, "succeeded", {"units_computed": outcome.units_computed}, cancel_requested=0)
+        elif outcome.kind == "stopped" or cancelling:
+            self._set_state(cid, "cancelled", {"reason": "cancelled", "units_left": outcome.units_left},
+                            cancel_requested=0)
+        else:
+            self._set_state(cid, "queued", {"reason": run.reason or outcome.message, "units_left": outcome.units_left})
+
+    def _start_queued(self) -> None:
+        running = self.db.query("SELECT owner, spec_hash FROM campaigns WHERE state IN ('running', 'cancelling')")
+        free = self.config.max_running - len(running)
+        if free <= 0:
+            return
+        busy = {r["spec_hash"] for r in running}
+        queued = [r for r in self.db.query("SELECT id, owner, priority, number, spec_hash FROM campaigns "
+                                           "WHERE state = 'queued' AND cancel_requested = 0")
+                  if r["spec_hash"] not in busy]
+        for row in fair_order(queued, Counter(r["owner"] for r in running), self.config.user_max_running):
+            if free <= 0:
+                break
+            if row["spec_hash"] in busy:
+                continue
+            busy.add(row["spec_hash"])
+            free -= 1
+            self._launch(row["id"])
+
+    def _launch(self, cid: str) -> None:
+        row = self.db.campaign(cid)
+        now = time.time()
+        self._set_state(cid, "running", {"run": row["runs"] + 1}, runs=row["runs"] + 1, started=now, run_started=now,
+                        run_points=0, message=None)
+        task = asyncio.create_task(self._run(cid, row), name=f"sweep-run-{cid}")
+        run = Run(task)
+        self.runs[cid] = run
+        task.add_done_callback(lambda _: self.wake())
+
+    async def _run(self, cid: str, row: dict[str, Any]) -> RunOutcome:
+        spec = parse_spec(json.loads(row["spec_json"]))
+        run = self.runs[cid]
+        run_points = 0
+
+        def on_prepared(counts: dict[str, int]) -> None:
+            self.db.update(cid, ("progress", counts), **counts)
+            self.notify()
+
+        def on_unit(res, counts: dict[str, int]) -> None:
+            nonlocal run_points
+            run_points += res.points
+            data = {"unit": res.unit.name, "points": res.points, "failed": res.failed, **counts}
+            if res.error:
+                data["error"] = res.error[:300]
+            self.db.update(cid, ("unit", data), run_points=run_points, **counts)
+            self.notify()
+
+        await asyncio.sleep(0)  # let _launch register the run
+        return await drive(spec, Path(row["store"]), self.client, stop=run.stop, abort=run.abort,
+                           cancel_timeout=self.config.cancel_timeout, retry_failed=bool(row["retry_failed"]),
+                           on_prepared=on_prepared, on_unit=on_unit)

@@ -1,0 +1,213 @@
+"""The service's side of the campaign engine: an asynchronous unit driver and the atlas read-outs.
+
+:func:`drive` runs one campaign on an asynchronous ``distributed.Client`` on the caller's event loop.
+It reuses the engine's pieces as they are: :class:`sweep.runner.Campaign` for the lock, the template, the
+resume scan and the per-unit bookkeeping (``prepare``, ``close`` and the unit commit of failures), the
+same task function (:func:`sweep.runner.run_unit`) with the same arguments and the same deterministic
+keys (:meth:`sweep.plan.Plan.key`), so a service campaign and ``sweep run`` of the same spec write the
+same atlas. What it adds is what a long-running service needs and ``Campaign.arun`` does not do:
+
+- a unit whose future is *cancelled* (the client lost the scheduler, or the service cancelled it) is
+  not committed as failed: it stays pending and the next run computes it;
+- ``stop`` (a cancel): no more submissions, the units in flight finish, bounded by ``cancel_timeout``
+  seconds, after which they are cancelled (and stay pending);
+- ``abort`` (the scheduler is lost, or the service shuts down): return at once, commit nothing more.
+
+Only a task that raised (after ``run.retries``) or kept killing workers commits its points as failed,
+exactly as in the CLI runner.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sweep import store as st_store
+from sweep.plan import DONE, FAILED, Plan, make_plan
+from sweep.runner import Campaign, UnitResult
+from sweep.spec import CampaignSpec
+
+__all__ = ["RunOutcome", "drive", "atlas_counts", "read_counts", "summary_rows"]
+
+log = logging.getLogger("sweep.service")
+
+
+@dataclass
+class RunOutcome:
+    kind: str  # "complete" | "stopped" (cancel) | "lost" (scheduler lost or service stopping)
+    message: str = ""
+    units_computed: int = 0
+    units_left: int = 0
+
+
+def atlas_counts(plan: Plan, states: np.ndarray) -> dict[str, int]:
+    """Units and points by state, from the per-unit states of a scan (the atlas is the truth)."""
+    points = np.zeros(plan.unit_shape, dtype=np.int64)
+    for unit in plan.units():
+        points[unit.index] = plan.points(unit)
+    done = (states == DONE) | (states == FAILED)
+    return {"units_total": plan.n_units, "units_done": int(done.sum()), "units_failed": int((states == FAILED).sum()),
+            "points_total": plan.n_points, "points_done": int(points[done].sum()),
+            "points_failed": int(points[states == FAILED].sum())}
+
+
+def read_counts(spec: CampaignSpec, path: Path) -> dict[str, int] | None:
+    """The counts of an existing atlas (read-only: status chunks only), or None if there is none yet."""
+    plan = make_plan(spec)
+    if not (path / "zarr.json").exists():
+        return None
+    try:
+        return atlas_counts(plan, st_store.scan(plan, path).states)
+    except Exception:  # an interrupted template
+        return None
+
+
+async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, abort: asyncio.Event,
+                cancel_timeout: float, retry_failed: bool = False,
+                on_prepared: Callable[[dict[str, int]], None] | None = None,
+                on_unit: Callable[[UnitResult, dict[str, Any]], None] | None = None) -> RunOutcome:
+    """Compute the pending units of ``spec`` into the atlas at ``path`` on the asynchronous ``client``."""
+    campaign = Campaign(spec.with_store(os.fspath(path)), retry_failed=retry_failed, progress=False,
+                        say=lambda msg: log.info("%s: %s", path.name, msg))
+    await asyncio.to_thread(campaign.prepare)
+    state = "finished"
+    try:
+        counts = await asyncio.to_thread(lambda: atlas_counts(campaign.plan, st_store.scan(campaign.plan,
+                                                                                           campaign.path).states))
+        if retry_failed:  # the failed units will be computed again: not done
+            counts["units_done"] -= counts["units_failed"]
+            counts["points_done"] -= counts["points_failed"]
+            counts["units_failed"] = counts["points_failed"] = 0
+        if on_prepared is not None:
+            on_prepared(counts)
+        if not campaign.pending:
+            return RunOutcome("complete")
+        outcome = await _drive_units(campaign, client, stop, abort, cancel_timeout, counts, on_unit)
+        state = {"complete": "finished", "stopped": "stopped"}.get(outcome.kind, "interrupted")
+        return outcome
+    except BaseException:
+        state = "error"
+        raise
+    finally:
+        await asyncio.shield(asyncio.to_thread(campaign.close, state))
+
+
+async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: asyncio.Event, cancel_timeout: float,
+                       counts: dict[str, int], on_unit) -> RunOutcome:
+    plan = campaign.plan
+    threads = sum((await client.nthreads()).values())
+    window = campaign._window(threads)
+    retries = campaign.spec.run.retries
+    todo = list(reversed(campaign.pending))  # pop() from the end: plan order
+    inflight: dict[str, tuple[Any, Any]] = {}
+    finished: asyncio.Queue = asyncio.Queue()
+    trackers: set[asyncio.Task] = set()
+    lost = forced = False
+    deadline = None
+    computed = 0
+
+    async def track(fut, unit) -> None:
+        try:
+            exc = await fut.exception()
+        except Exception as e:  # the connection went away while waiting
+            exc = e
+        status, value = fut.status, None
+        if status == "finished":
+            try:
+                value = await fut
+            except Exception as e:
+                status, exc = "lost", e
+        await finished.put((fut, unit, status, value, exc))
+
+    def submit_one() -> None:
+        unit = todo.pop()
+        fut = client.submit(*campaign._submit_args(unit), key=plan.key(unit), retries=retries, pure=False)
+        inflight[fut.key] = (fut, unit)
+        task = asyncio.ensure_future(track(fut, unit))
+        trackers.add(task)
+        task.add_done_callback(trackers.discard)
+
+    try:
+        while True:
+            if abort.is_set():
+                break
+            if not (stop.is_set() or lost):
+                while todo and len(inflight) < window:
+                    submit_one()
+            if not inflight:
+                break
+            if stop.is_set() and deadline is None:
+                deadline = time.monotonic() + cancel_timeout
+            try:
+                fut, unit, status, value, exc = await asyncio.wait_for(finished.get(), 0.25)
+            except TimeoutError:
+                if deadline is not None and not forced and time.monotonic() > deadline:
+                    forced = True
+                    log.info("%s: cancel timeout: cancelling %d unit(s) in flight", campaign.path.name, len(inflight))
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 10)
+                continue
+            inflight.pop(fut.key, None)
+            if status in ("finished", "error"):
+                res = await asyncio.to_thread(campaign._finish, unit, status, value, exc, None)
+                computed += 1
+                counts["units_done"] += 1
+                counts["points_done"] += res.points
+                if res.failed:
+                    counts["units_failed"] += 1
+                    counts["points_failed"] += res.points
+                if on_unit is not None:
+                    on_unit(res, dict(counts))
+            elif not (forced or abort.is_set()):
+                lost = True  # cancelled by someone else than us: the client lost the scheduler
+                log.warning("%s: unit %s came back %s (%s); the campaign goes back to the queue",
+                            campaign.path.name, unit.name, status, exc)
+            with contextlib.suppress(Exception):
+                fut.release()
+    finally:
+        if inflight:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 5)
+        for task in list(trackers):
+            task.cancel()
+    left = len(todo) + len(inflight)
+    if abort.is_set() or lost:
+        return RunOutcome("lost", "the dask scheduler was lost" if lost else "aborted", computed, left)
+    if stop.is_set() and left:
+        return RunOutcome("stopped", "cancelled", computed, left)
+    return RunOutcome("complete", "", computed, 0)
+
+
+# ---------------------------------------------------------------- read-outs
+def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
+    """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`)."""
+    import sweep
+    from sweep import queries
+
+    ds = sweep.open_atlas(path)
+    summ = queries.summary(ds, tol).load()
+    rows = []
+    for b in summ["branch"].values:
+        for g in summ["gamma"].values:
+            for h in summ["h"].values:
+                r = summ.sel(branch=b, gamma=g, h=h)
+                rows.append({"branch": int(b), "gamma": float(g), "h": float(h), "points": int(r["points"]),
+                             "computed": int(r["computed"]), "states": int(r["states"]), "failed": int(r["failed"]),
+                             "stable_fraction": _num(r["stable_fraction"]), "max_re_lambda": _num(r["max_re_lambda"]),
+                             "omega_at": _num(r["omega_at"]), "c1_at": _num(r["c1_at"])})
+    return rows
+
+
+def _num(x) -> float | None:
+    v = float(x)
+    return None if math.isnan(v) else v
