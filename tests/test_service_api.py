@@ -1,0 +1,295 @@
+"""The service end to end: a real `sweep serve` (embedded LocalCluster, 2 worker processes) in a subprocess.
+
+Submit -> the atlas equals `sweep run` of the same spec value for value and /summary equals `sweep show`;
+the same spec from two users runs once; idempotency keys; cancel of a running campaign within the
+timeout and a resubmit that completes the atlas; authentication; malformed specs and limits.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_service_support import (
+    Service,
+    add_token,
+    assert_atlas_equal,
+    child_env,
+    committed_units,
+    events,
+    reference_atlas,
+    sweep,
+    tiny_spec,
+    wait_state,
+)
+
+pytestmark = pytest.mark.cluster
+
+CANCEL_TIMEOUT = 30
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    state = tmp_path_factory.mktemp("service-state")
+    tokens = {u: add_token(state, u, admin=(u == "root")) for u in ("alice", "bob", "carol", "root")}
+    service = Service(state, "--workers", "2", "--max-running", "2", "--user-max-running", "1",
+                      "--max-body-bytes", "20000", "--max-points", "5000", "--max-cells", "50",
+                      "--cancel-timeout", str(CANCEL_TIMEOUT))
+    service.tokens = tokens
+    try:
+        service.start()
+        yield service
+    finally:
+        service.stop()
+
+
+@pytest.fixture
+def alice(svc):
+    with svc.client(svc.tokens["alice"]) as c:
+        yield c
+
+
+@pytest.fixture
+def bob(svc):
+    with svc.client(svc.tokens["bob"]) as c:
+        yield c
+
+
+@pytest.fixture
+def root(svc):
+    with svc.client(svc.tokens["root"]) as c:
+        yield c
+
+
+def toml_text(spec: dict) -> str:
+    """The spec as TOML (the tiny specs only use tables of scalars, lists and inline ranges)."""
+
+    def value(v):
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, str):
+            return json.dumps(v)
+        return repr(v)
+
+    return "\n".join(f"[{table}]\n" + "\n".join(f"{k} = {value(v)}" for k, v in body.items()) + "\n"
+                     for table, body in spec.items())
+
+
+@pytest.mark.slow
+def test_end_to_end_equals_sweep_run_and_show(svc, alice, tmp_path):
+    spec = tiny_spec(cells=10)
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text(toml_text(spec))
+    token_file = tmp_path / "token"
+    token_file.write_text(svc.tokens["alice"])
+    r = sweep("submit", os.fspath(spec_file), "--server", svc.url, "--token-file", os.fspath(token_file))
+    assert r.returncode == 0, r.stderr
+    cid = r.stdout.strip()
+    w = sweep("watch", cid, "--server", svc.url, env=child_env(SWEEP_TOKEN=svc.tokens["alice"]), timeout=180)
+    assert w.returncode == 0, w.stderr
+    camp = alice.get(f"/campaigns/{cid}").json()
+    assert camp["state"] == "succeeded"
+    assert camp["progress"]["points_done"] == camp["progress"]["points_total"] == 2 * 4 * 6
+    atlas = alice.get(f"/campaigns/{cid}/atlas").json()
+    assert atlas["complete"] and atlas["exists"]
+    assert Path(atlas["path"]).name == f"{camp['spec_hash']}.zarr"
+
+    cli_spec = dict(spec, run=dict(spec["run"], store=os.fspath(tmp_path / "cli.zarr")))
+    (tmp_path / "cli.json").write_text(json.dumps(cli_spec))
+    run = sweep("run", os.fspath(tmp_path / "cli.json"), "--workers", "1", "--no-progress", "--dashboard", ":0",
+                timeout=240)
+    assert run.returncode == 0, run.stderr
+    import xarray as xr
+
+    cli = xr.open_zarr(os.fspath(tmp_path / "cli.zarr"), consolidated=True)
+    assert_atlas_equal(atlas["path"], {name: cli[name].values for name in cli.data_vars})
+
+    show = sweep("show", os.fspath(tmp_path / "cli.zarr"), "--json")
+    assert show.returncode == 0, show.stderr
+    summary = alice.get(f"/campaigns/{cid}/summary").json()
+    assert summary["rows"] == json.loads(show.stdout)["rows"]
+    assert summary["tol"] == json.loads(show.stdout)["tol"]
+    listed = sweep("campaigns", "--server", svc.url, "--json", env=child_env(SWEEP_TOKEN=svc.tokens["alice"]))
+    assert cid in [c["id"] for c in json.loads(listed.stdout)]
+
+
+def test_same_spec_from_two_users_runs_once(svc, alice, bob):
+    spec = tiny_spec(cells=11)
+    first = alice.post("/campaigns", json=spec)
+    assert first.status_code == 201, first.text
+    cid = first.json()["id"]
+    second = bob.post("/campaigns", json=spec)
+    if second.status_code == 409:  # the first is still active: refused, naming it
+        assert second.headers["content-type"].startswith("application/problem+json")
+        assert second.json()["campaign_id"] == cid and cid in second.json()["detail"]
+    wait_state(alice, cid, "succeeded")
+    if second.status_code == 409:
+        second = bob.post("/campaigns", json=spec)
+    assert second.status_code == 201, second.text
+    again = wait_state(bob, second.json()["id"], "succeeded")
+    assert again["spec_hash"] == first.json()["spec_hash"]
+    units_computed = [e for e in events(bob, again["id"]) if e["type"] == "unit"]
+    assert units_computed == []  # the atlas was complete: nothing computed twice
+    assert len([e for e in events(alice, cid) if e["type"] == "unit"]) == again["progress"]["units_total"]
+
+
+def test_idempotency_key_makes_one_campaign(svc, alice, root):
+    spec = tiny_spec(cells=12)
+    body = json.dumps(spec)
+
+    def post(_):
+        with svc.client(svc.tokens["alice"]) as c:
+            return c.post("/campaigns", content=body, headers={"Content-Type": "application/json",
+                                                               "Idempotency-Key": "k-12"})
+
+    with cf.ThreadPoolExecutor(10) as pool:
+        responses = list(pool.map(post, range(10)))
+    assert sorted(r.status_code for r in responses) == [200] * 9 + [201], [r.text for r in responses]
+    ids = {r.json()["id"] for r in responses}
+    assert len(ids) == 1
+    cid = ids.pop()
+    all_campaigns = root.get("/campaigns", params={"limit": 200}).json()["items"]
+    assert [c["id"] for c in all_campaigns if c["spec"]["lattice"]["cells"] == 12] == [cid]
+    other = alice.post("/campaigns", json=tiny_spec(cells=12, h=[0.06]), headers={"Idempotency-Key": "k-12"})
+    assert other.status_code == 422 and other.json()["errors"][0]["field"] == "Idempotency-Key"
+    wait_state(alice, cid, "succeeded")
+
+
+def test_cancel_running_then_resubmit_completes(svc, alice):
+    spec = tiny_spec(cells=9, c1={"start": 0.15, "stop": 0.75, "num": 12},
+                     omega={"start": -0.1, "stop": 0.6, "num": 20})
+    spec["run"].update(c1_per_unit=1, window=1)  # one unit in flight: a run of a few seconds
+    r = alice.post("/campaigns", json=spec)
+    assert r.status_code == 201, r.text
+    cid = r.json()["id"]
+    t0 = time.monotonic()
+    while not [e for e in events(alice, cid) if e["type"] == "unit"]:
+        assert time.monotonic() - t0 < 120, "no unit finished"
+        time.sleep(0.2)
+    c = alice.post(f"/campaigns/{cid}/cancel")
+    assert c.status_code == 202 and c.json()["cancel_requested"]
+    t_cancel = time.monotonic()
+    camp = wait_state(alice, cid, ("cancelled", "succeeded"), timeout=CANCEL_TIMEOUT + 30)
+    assert camp["state"] == "cancelled", "the campaign finished before the cancel took effect"
+    assert time.monotonic() - t_cancel < CANCEL_TIMEOUT + 10
+    states = [e["data"]["state"] for e in events(alice, cid) if e["type"] == "state"]
+    assert states == ["running", "cancelling", "cancelled"]
+    store = alice.get(f"/campaigns/{cid}/atlas").json()["path"]
+    done_before = committed_units(spec, store)
+    assert 0 < len(done_before) < camp["progress"]["units_total"]
+    again = alice.post(f"/campaigns/{cid}/resubmit")
+    assert again.status_code == 202, again.text
+    assert alice.post(f"/campaigns/{cid}/resubmit").status_code == 409  # already requested
+    wait_state(alice, cid, "succeeded", timeout=180)
+    evs = events(alice, cid)
+    resubmitted = next(e["seq"] for e in evs if e["type"] == "resubmit_requested")
+    computed = [e["data"]["unit"] for e in evs if e["type"] == "unit" and e["seq"] > resubmitted]
+    assert [e["seq"] for e in evs] == list(range(1, len(evs) + 1))
+    assert not set(computed) & done_before, "a committed unit was computed again"
+    assert len(computed) == len(set(computed)) == camp["progress"]["units_total"] - len(done_before)
+    assert_atlas_equal(store, reference_atlas(spec))
+    assert alice.post(f"/campaigns/{cid}/resubmit").status_code == 202  # terminal: allowed, nothing to compute
+    wait_state(alice, cid, "succeeded")
+
+
+def test_auth(svc, alice, bob, root):
+    cid = alice.get("/campaigns").json()["items"][0]["id"]
+    with svc.client() as anon:
+        r = anon.get("/campaigns")
+        assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer")
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert anon.get("/campaigns", headers={"Authorization": f"Basic {svc.tokens['alice']}"}).status_code == 401
+        assert anon.get("/campaigns", headers={"Authorization": "Bearer"}).status_code == 401
+        assert anon.get("/campaigns", headers={"Authorization": "Bearer swp_not-a-token"}).status_code == 401
+        assert anon.post("/campaigns", json=tiny_spec()).status_code == 401
+        assert anon.get("/health").status_code == 200  # no token needed
+    with svc.client(svc.tokens["carol"]) as carol:
+        assert carol.get("/campaigns").status_code == 200
+        r = sweep("serve", "token", "revoke", "carol", "--state", os.fspath(svc.state))
+        assert r.returncode == 0, r.stderr
+        assert carol.get("/campaigns").status_code == 401
+    for method, path in (("GET", ""), ("GET", "/events"), ("GET", "/summary"), ("GET", "/atlas"),
+                         ("POST", "/cancel"), ("POST", "/resubmit"), ("DELETE", "")):
+        assert bob.request(method, f"/campaigns/{cid}{path}").status_code == 404, (method, path)
+    assert cid not in [c["id"] for c in bob.get("/campaigns").json()["items"]]
+    assert root.get(f"/campaigns/{cid}").status_code == 200
+    assert cid in [c["id"] for c in root.get("/campaigns", params={"owner": "alice"}).json()["items"]]
+
+
+BAD_SPECS = [  # (path, value, the field the 422 names)
+    ("lattice.cells", 1, "lattice.cells"),
+    ("lattice.cells", "ten", "lattice.cells"),
+    ("lattice.c2", -1.0, "lattice.c2"),
+    ("lattice.boundary", "periodic", "lattice.boundary"),
+    ("lattice.colour", "red", "lattice.colour"),
+    ("grid.omega", {"start": 0, "stop": 1}, "grid.omega"),
+    ("grid.omega", {"start": 0, "stop": 1, "num": 0}, "grid.omega.num"),
+    ("grid.omega", [0.3, 0.2], "grid.omega"),
+    ("grid.c1", [-0.1, 0.2], "grid.c1"),
+    ("grid.gamma", [-0.01], "grid.gamma"),
+    ("grid.h", "x", "grid.h"),
+    ("grid.branch", 2, "grid.branch"),
+    ("solver.method", "magic", "solver.method"),
+    ("solver.tol", 0.0, "solver.tol"),
+    ("solver.max_iter", 0, "solver.max_iter"),
+    ("run.c1_per_unit", 0, "run.c1_per_unit"),
+    ("run.c1_per_unit", 9, "run.c1_per_unit"),
+    ("run.retries", -1, "run.retries"),
+    ("colour", 1, "colour"),
+]
+
+
+def _with(path: str, value) -> dict:
+    spec = tiny_spec(cells=8)
+    *parents, last = path.split(".")
+    cur = spec
+    for p in parents:
+        cur = cur[p]
+    cur[last] = value
+    return spec
+
+
+def test_malformed_specs_are_422_naming_the_field_and_write_nothing(svc, alice, root):
+    before = root.get("/campaigns", params={"limit": 200}).json()["items"]
+    atlases = sorted(os.listdir(svc.state / "atlases"))
+    for path, value, field in BAD_SPECS:
+        r = alice.post("/campaigns", json=_with(path, value))
+        assert r.status_code == 422, (path, r.text)
+        assert r.headers["content-type"].startswith("application/problem+json")
+        problem = r.json()
+        assert problem["status"] == 422 and problem["errors"][0]["field"] == field, (path, problem)
+        assert f"`{field}" in problem["detail"], problem["detail"]
+    no_grid = tiny_spec(cells=8)
+    del no_grid["grid"]
+    for body, ctype, field in ((json.dumps(no_grid), "application/json", "grid"),
+                               ("{not json", "application/json", "body"),
+                               ("[1, 2]", "application/json", "body"),
+                               ("[lattice\ncells = ", "application/toml", "body")):
+        r = alice.post("/campaigns", content=body, headers={"Content-Type": ctype})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == field, r.text
+    assert alice.post("/campaigns", content="x = 1", headers={"Content-Type": "text/csv"}).status_code == 415
+    r = alice.post("/campaigns", json=dict(tiny_spec(cells=8), padding="x" * 30000))
+    assert r.status_code == 413
+    r = alice.post("/campaigns", json=tiny_spec(cells=8, omega={"start": -0.1, "stop": 0.6, "num": 1000}))
+    assert r.status_code == 413 and "points" in r.json()["detail"]
+    r = alice.post("/campaigns", json=_with("lattice.cells", 60))
+    assert r.status_code == 413 and r.json()["errors"][0]["field"] == "lattice.cells"
+    r = alice.get("/campaigns", params={"state": "bogus"})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "query.state"
+    assert root.get("/campaigns", params={"limit": 200}).json()["items"] == before
+    assert sorted(os.listdir(svc.state / "atlases")) == atlases
+
+
+def test_tokens_never_logged(svc):
+    log = svc.log() + (svc.state / "service.log").read_text()
+    assert "POST /v1/campaigns" in log  # the log is the one we think
+    for user, token in svc.tokens.items():
+        assert token not in log, f"the token of {user} is in the log"
+        assert token[len("swp_"):][:12] not in log

@@ -1,0 +1,231 @@
+"""Helpers of the service tests: a real `sweep serve` in a subprocess, tokens, tiny specs, a reference atlas.
+
+Not a test module itself (it holds no tests); the ``test_`` prefix keeps it with the files it serves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+TINY = {
+    "lattice": {"cells": 10, "c2": 1.0, "boundary": "paper"},
+    "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": 6}, "c1": {"start": 0.15, "stop": 0.75, "num": 4},
+             "h": [0.05], "gamma": [0.04], "branch": "both"},
+    "solver": {"method": "phase-locked", "tol": 1e-10, "max_iter": 30},
+    "run": {"c1_per_unit": 2},
+}
+
+
+def tiny_spec(cells: int = 10, **grid) -> dict:
+    """A tiny spec; ``cells`` (8-12) or a grid override make distinct specs (distinct atlases)."""
+    d = copy.deepcopy(TINY)
+    d["lattice"]["cells"] = cells
+    d["grid"].update(grid)
+    return d
+
+
+def child_env(**extra: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SWEEP_")}
+    env.update(BLAS_ENV, PYTHONWARNINGS="ignore", **extra)
+    return env
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sweep(*args: str, timeout: float = 300, cwd=None, env=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sweep.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd, env=env or child_env())
+
+
+def add_token(state: Path, user: str, admin: bool = False) -> str:
+    r = sweep("serve", "token", "add", user, "--state", os.fspath(state), *(["--admin"] if admin else []))
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip()
+
+
+def kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+    """Signal a process we started with start_new_session=True, and everything in its session."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, sig)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 20) -> None:
+    if proc.poll() is None:
+        kill_group(proc, signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            pass
+    kill_group(proc, signal.SIGKILL)  # workers left in the session, if any
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=10)
+
+
+class Service:
+    """`sweep serve` on 127.0.0.1 in its own session; logs in ``state/test-serve.log``."""
+
+    def __init__(self, state: Path, *args: str, port: int | None = None):
+        self.state = Path(state)
+        self.state.mkdir(parents=True, exist_ok=True)
+        self.args = args
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+        self.log_path = self.state / "test-serve.log"
+
+    def start(self, *, connected: bool = True, timeout: float = 90) -> Service:
+        log = open(self.log_path, "a")
+        self.proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(self.state),
+                                      "--port", str(self.port), *self.args], stdout=log, stderr=subprocess.STDOUT,
+                                     env=child_env(), start_new_session=True)
+        log.close()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
+            try:
+                h = httpx.get(self.url + "/v1/health", timeout=2).json()
+                if h["scheduler"]["connected"] or not connected:
+                    return self
+            except (httpx.HTTPError, ValueError):
+                pass
+            time.sleep(0.2)
+        raise AssertionError(f"sweep serve did not come up in {timeout} s:\n{self.log()[-3000:]}")
+
+    def log(self) -> str:
+        return self.log_path.read_text() if self.log_path.exists() else ""
+
+    def client(self, token: str | None = None, **kw) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url + "/v1", headers=headers, timeout=kw.pop("timeout", 30), **kw)
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            stop_process(self.proc)
+
+    def kill9(self) -> None:
+        """SIGKILL the service and its embedded cluster (its whole session) and wait for it."""
+        kill_group(self.proc)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=10)
+
+
+def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> dict:
+    states = {states} if isinstance(states, str) else set(states)
+    t0 = time.monotonic()
+    seq = 0
+    while time.monotonic() - t0 < timeout:
+        r = client.get(f"/campaigns/{cid}", params={"wait": 5, "after_seq": seq})
+        r.raise_for_status()
+        camp = r.json()
+        if camp["state"] in states:
+            return camp
+        seq = camp["seq"]
+    raise AssertionError(f"campaign {cid} not in {states} after {timeout} s (last: {camp['state']})")
+
+
+def events(client: httpx.Client, cid: str) -> list[dict]:
+    out, after = [], 0
+    while True:
+        page = client.get(f"/campaigns/{cid}/events", params={"after": after, "limit": 1000}).json()
+        out += page["events"]
+        if not page["events"]:
+            return out
+        after = page["last_seq"]
+
+
+def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
+    """Every variable of a spec's atlas computed in this process, unit by unit (no dask, no store)."""
+    from sweep.plan import make_plan
+    from sweep.spec import parse_spec
+    from workers.states import VARIABLES
+    from workers.unit import compute_unit
+
+    s = parse_spec(spec)
+    plan = make_plan(s)
+    axes = s.axes
+    out = {name: np.zeros(plan.shape, dtype=dtype) for name, dtype in VARIABLES.items()}
+    for unit in plan.units():
+        arrays = compute_unit(axes["omega"], axes["c1"][unit.c1_start:unit.c1_stop], unit.h, unit.gamma, unit.branch,
+                              cells=s.lattice.cells, c2=s.lattice.c2, boundary=s.lattice.boundary,
+                              method=s.solver.method, tol=s.solver.tol, max_iter=s.solver.max_iter)
+        for name in VARIABLES:
+            out[name][unit.selection] = arrays[name][None, None, None]
+    return out
+
+
+def assert_atlas_equal(path: str | Path, reference: dict[str, np.ndarray]) -> None:
+    import xarray as xr
+
+    ds = xr.open_zarr(os.fspath(path), consolidated=True)
+    for name, ref in reference.items():
+        np.testing.assert_array_equal(ds[name].values, ref, err_msg=f"variable {name}")
+
+
+def committed_units(spec: dict, path: str | Path) -> set[str]:
+    """Names of the units whose status chunk is committed (read-only scan of the atlas)."""
+    from sweep import store as st_store
+    from sweep.plan import PENDING, make_plan
+    from sweep.spec import parse_spec
+
+    plan = make_plan(parse_spec(spec))
+    states = st_store.scan(plan, Path(path)).states
+    return {plan.unit(i).name for i in zip(*np.nonzero(states != PENDING))}
+
+
+class DaskProcesses:
+    """A real `dask scheduler` and `dask worker` (2 x 1 thread) on a fixed port; restartable."""
+
+    def __init__(self, workdir: Path, port: int | None = None, nworkers: int = 2):
+        self.port = port or free_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.workdir = Path(workdir)
+        self.nworkers = nworkers
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self) -> DaskProcesses:
+        dask = Path(sys.executable).parent / "dask"
+        log = open(self.workdir / "dask.log", "a")
+        self.scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(self.port),
+                                           "--dashboard-address", "127.0.0.1:0", "--no-show"],
+                                          env=child_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.worker = subprocess.Popen([str(dask), "worker", self.address, "--nworkers", str(self.nworkers),
+                                        "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
+                                        "--memory-limit", "0"], env=child_env(), stdout=log,
+                                       stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
+        log.close()
+        self.procs += [self.scheduler, self.worker]
+        from distributed import Client
+
+        with Client(self.address, timeout=60) as client:
+            client.wait_for_workers(self.nworkers, timeout=90)
+        return self
+
+    def kill(self) -> None:
+        """SIGKILL the scheduler, then the workers."""
+        for proc in (self.scheduler, self.worker):
+            kill_group(proc)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            stop_process(proc, timeout=10)
