@@ -40,7 +40,7 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--retry-failed", action="store_true", help="compute again the units marked failed")
     p.add_argument("--dashboard", default=":8787", metavar="ADDRESS",
-                   help="dashboard address of the embedded cluster (default :8787; :0 for any free port)")
+                   help="dashboard address of the embedded cluster (default :8787; :0 for any free port; none)")
 
 
 def register(subparsers) -> None:
@@ -83,7 +83,8 @@ def _sigterm_to_interrupt() -> None:
 
 def _campaign_kwargs(args) -> dict:
     return {"workers": args.workers, "scheduler": args.scheduler, "progress": not args.no_progress,
-            "retry_failed": args.retry_failed, "dashboard_address": args.dashboard}
+            "retry_failed": args.retry_failed,
+            "dashboard_address": None if args.dashboard.lower() == "none" else args.dashboard}
 
 
 def _exit_code(result) -> int:
@@ -143,9 +144,9 @@ def status_report(path: Path) -> dict:
     owner = st_store.lock_owner(path)
     status_counts = {}
     if scan.status is not None:
-        values, counts = np.unique(scan.status, return_counts=True)
+        counts = np.bincount(scan.status.view(np.uint8).ravel(), minlength=256)
         names = {v: k for k, v in st.FLAGS.items()}
-        status_counts = {names.get(int(v), str(int(v))): int(c) for v, c in zip(values, counts)}
+        status_counts = {names.get(int(v), str(int(v))): int(counts[v]) for v in np.flatnonzero(counts)}
     return {
         "store": os.fspath(path),
         "spec_hash": plan.hash,

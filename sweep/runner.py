@@ -350,7 +350,7 @@ def _exception(fut) -> BaseException | None:
 
 
 # ---------------------------------------------------------------- clusters
-def make_local_cluster(workers: int | None = None, *, dashboard_address: str = ":8787"):
+def make_local_cluster(workers: int | None = None, *, dashboard_address: str | None = ":8787"):
     """An embedded LocalCluster: processes, one thread each, one worker per core, BLAS threads 1."""
     import logging
 
@@ -383,7 +383,7 @@ def _resolve(spec_or_path) -> CampaignSpec:
 
 def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
                  client=None, stop=None, on_unit: Callable | None = None, retry_failed: bool = False,
-                 dashboard_address: str = ":8787", say: Callable[[str], None] | None = _say) -> CampaignResult:
+                 dashboard_address: str | None = ":8787", say: Callable[[str], None] | None = _say) -> CampaignResult:
     """Create or continue the atlas of a spec and compute every pending unit. Returns the campaign's figures.
 
     ``client``: an existing (synchronous) distributed Client; ``scheduler``: the address of a running

@@ -40,7 +40,6 @@ from sweep.errors import StoreError
 from sweep.plan import DIMS, DONE, FAILED, PENDING, Plan, Unit, make_plan, unit_states
 from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
 from workers import status as st
-from workers.states import VARIABLES
 
 __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
            "template_dataset", "create_or_open", "create_template", "read_attrs", "read_spec", "check_spec",
@@ -49,7 +48,13 @@ __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "Store
 
 LOCK_NAME = ".sweep-lock.json"
 PROGRESS_NAME = ".sweep-progress.json"
-DATA_VARIABLES = [name for name in VARIABLES if name != "status"]
+
+
+def _variables() -> dict[str, str]:
+    """``workers.states.VARIABLES``, imported only when needed (it pulls in scipy; `sweep status` does not)."""
+    from workers.states import VARIABLES
+
+    return VARIABLES
 
 VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
     "max_re_lambda": {"long_name": "largest real part of the linearization spectrum", "units": "1"},
@@ -130,7 +135,7 @@ def template_dataset(spec: CampaignSpec, plan: Plan | None = None):
     for name, values in spec.axes.items():
         coords[name] = xr.Variable((name,), values, attrs=COORD_ATTRS[name])
     data_vars = {}
-    for name, dtype in VARIABLES.items():
+    for name, dtype in _variables().items():
         fill = np.nan if np.dtype(dtype).kind == "f" else 0
         arr = da.full(plan.shape, fill, dtype=dtype, chunks=plan.shape)  # one dask chunk: a one-task graph
         var = xr.Variable(DIMS, arr, attrs=VARIABLE_ATTRS[name])
@@ -412,25 +417,46 @@ def chunk_file(path: Path, variable: str, unit: Unit) -> Path:
 
 
 def scan(plan: Plan, path: Path) -> ScanResult:
-    """Read the status chunks and classify every unit. Undecodable (torn) status chunks count as pending."""
+    """Read the status chunks and classify every unit. Undecodable (torn) status chunks count as pending.
+
+    Only the chunk files that exist are read (concurrently); a missing one is a pending unit.
+    """
+    import asyncio
+
+    from zarr.core.sync import sync
+
     arr = _status_array(path)
     if tuple(arr.shape) != plan.shape or tuple(arr.chunks) != plan.chunks:
         raise StoreError(f"{os.fspath(path)!r}: `status` has shape {arr.shape} and chunks {arr.chunks}, the spec "
                          f"needs {plan.shape} and {plan.chunks}")
-    try:
-        status = np.asarray(arr[...])
-        return ScanResult(unit_states(plan, status), [], status)
-    except Exception:  # a chunk does not decode: find which, one unit at a time
-        pass
+    root = path / "status"
+    present = set()
+    for dirpath, _, files in os.walk(root):
+        rel = os.path.relpath(dirpath, root)
+        for f in files:
+            if not f.endswith(".partial") and f != "zarr.json":
+                present.add(f if rel == "." else f"{rel}/{f}".replace(os.sep, "/"))
+    encode = arr.metadata.encode_chunk_key
+    units = [u for u in plan.units() if encode((*u.index, 0)) in present] if present else []
     status = np.zeros(plan.shape, dtype=np.int8)
-    torn = []
-    for unit in plan.units():
+    torn: list[Unit] = []
+    aarr = arr._async_array
+
+    async def read(unit: Unit):
         try:
-            status[unit.selection] = arr[unit.selection]
+            return unit, await aarr.getitem(unit.selection)
         except Exception:
+            return unit, None
+
+    async def read_all():
+        return await asyncio.gather(*(read(u) for u in units))
+
+    for unit, values in (sync(read_all()) if units else []):
+        if values is None:
             torn.append(unit)
-    states = unit_states(plan, status)
-    return ScanResult(states, torn, status)
+        else:
+            status[unit.selection] = np.asarray(values)
+    return ScanResult(unit_states(plan, status), torn, status)
 
 
 def uncommit(path: Path, unit: Unit) -> None:
@@ -448,7 +474,7 @@ def verify(plan: Plan, path: Path) -> list[tuple[Unit, str]]:
 
     result = scan(plan, path)
     problems: list[tuple[Unit, str]] = [(u, "status chunk does not decode (torn)") for u in result.torn]
-    arrays = {name: zarr.open_array(os.fspath(path), path=name, mode="r") for name in VARIABLES}
+    arrays = {name: zarr.open_array(os.fspath(path), path=name, mode="r") for name in _variables()}
     for index in zip(*np.nonzero(result.states != PENDING)):
         unit = plan.unit(index)
         status = result.status[unit.selection]
@@ -491,7 +517,8 @@ def _check_lock(path: Path, run_id: str | None, unit: Unit) -> None:
 def _region_dataset(unit: Unit, arrays: dict[str, np.ndarray], names: list[str]):
     import xarray as xr
 
-    return xr.Dataset({name: (DIMS, np.asarray(arrays[name], dtype=VARIABLES[name])[None, None, None])
+    variables = _variables()
+    return xr.Dataset({name: (DIMS, np.asarray(arrays[name], dtype=variables[name])[None, None, None])
                        for name in names})
 
 
@@ -501,20 +528,26 @@ def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray
     arr = _status_array(path)
     _check_region(arr, unit)
     expected = (unit.c1_stop - unit.c1_start, arr.shape[4])
-    for name in VARIABLES:
+    variables = _variables()
+    for name in variables:
         if np.shape(arrays[name]) != expected:
             raise StoreError(f"unit {unit.name}: `{name}` has shape {np.shape(arrays[name])}, the region is {expected}")
     _check_lock(path, run_id, unit)
-    # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates)
-    kw = {"region": unit.region, "mode": "r+", "consolidated": True, "zarr_format": 3, "write_empty_chunks": True}
-    _region_dataset(unit, arrays, DATA_VARIABLES).to_zarr(os.fspath(path), **kw)
-    _check_lock(path, run_id, unit)
-    _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
+    # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates).
+    # write_empty_chunks through zarr's config rather than to_zarr(write_empty_chunks=True): the same effect
+    # (all-NaN chunks are stored), without xarray re-opening every array from disk.
+    import zarr
+
+    kw = {"region": unit.region, "mode": "r+", "consolidated": True, "zarr_format": 3}
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        _region_dataset(unit, arrays, [name for name in variables if name != "status"]).to_zarr(os.fspath(path), **kw)
+        _check_lock(path, run_id, unit)
+        _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
 
 
 def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
     out = {}
-    for name, dtype in VARIABLES.items():
+    for name, dtype in _variables().items():
         fill = np.nan if np.dtype(dtype).kind == "f" else 0
         out[name] = np.full(shape, fill, dtype=dtype)
     out["status"][:] = st.FAILED
