@@ -152,6 +152,18 @@ def events(client: httpx.Client, cid: str) -> list[dict]:
         after = page["last_seq"]
 
 
+def wait_for(get, predicate, timeout: float, interval: float = 0.2):
+    """Call ``get()`` until ``predicate(value)`` holds; returns the value."""
+    t0 = time.monotonic()
+    while True:
+        value = get()
+        if predicate(value):
+            return value
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out after {timeout} s; last value: {value!r}")
+        time.sleep(interval)
+
+
 def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
     """Every variable of a spec's atlas computed in this process, unit by unit (no dask, no store)."""
     from sweep.plan import make_plan

@@ -1,0 +1,139 @@
+"""The queue without computing: a real `sweep serve` whose scheduler is unreachable and whose queue is held.
+
+Caps hold exactly under concurrent submissions from several users (429 with Retry-After past them, no
+500, no "database is locked"); a second active submission of a spec is 409 naming the first; cancel
+of a queued campaign; delete; resubmit; the queue survives a restart; /health says the scheduler is
+lost; a non-loopback bind is refused while no token exists.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_service_support import (
+    Service,
+    add_token,
+    child_env,
+    events,
+    free_port,
+    sweep,
+    tiny_spec,
+    wait_for,
+    wait_state,
+)
+
+USER_MAX_QUEUED = 3
+
+
+@pytest.fixture(scope="module")
+def held(tmp_path_factory):
+    state = tmp_path_factory.mktemp("held-state")
+    users = ["u1", "u2", "u3", "u4", "u5", "u6"]
+    tokens = {u: add_token(state, u) for u in users}
+    service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-running", "0",
+                      "--user-max-queued", str(USER_MAX_QUEUED))
+    service.tokens = tokens
+    try:
+        service.start(connected=False)
+        yield service
+    finally:
+        service.stop()
+
+
+def test_health_says_the_scheduler_is_lost(held):
+    with held.client() as c:
+        h = c.get("/health").json()
+        assert h["status"] == "degraded" and not h["scheduler"]["connected"]
+        h = wait_for(lambda: c.get("/health").json(), lambda h: h["scheduler"]["last_error"], 40)
+    assert h["status"] == "degraded" and h["scheduler"]["lost_since"]
+
+
+def test_caps_hold_exactly_under_concurrent_submissions(held, tmp_path):
+    users = ["u1", "u2", "u3"]
+    jobs = [(u, i) for u in users for i in range(2 * USER_MAX_QUEUED)]
+
+    def post(job):
+        user, i = job
+        spec = tiny_spec(cells=8 + i % 5, h=[0.05 + 0.001 * i], gamma=[0.01 * (1 + users.index(user))])
+        with held.client(held.tokens[user]) as c:
+            return user, c.post("/campaigns", json=spec)
+
+    token_adders = [subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "token", "add", f"extra{k}",
+                                      "--state", os.fspath(held.state)], env=child_env(), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True) for k in range(3)]
+    with cf.ThreadPoolExecutor(len(jobs)) as pool:
+        results = list(pool.map(post, jobs))
+    for proc in token_adders:
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+    for user in users:
+        codes = sorted(r.status_code for u, r in results if u == user)
+        assert codes == [201] * USER_MAX_QUEUED + [429] * USER_MAX_QUEUED, (user, [r.text for _, r in results])
+    for _, r in results:
+        if r.status_code == 429:
+            assert int(r.headers["retry-after"]) > 0
+            assert r.headers["content-type"].startswith("application/problem+json")
+    with held.client(held.tokens["u1"]) as c:
+        q = c.get("/queue").json()
+        mine = [e for e in q["queued"] if e["owner"] == "u1"]
+        assert len(q["queued"]) == len(users) * USER_MAX_QUEUED and len(mine) == USER_MAX_QUEUED
+        assert all(e["id"] is None for e in q["queued"] if e["owner"] != "u1")
+        assert [e["position"] for e in q["queued"]] == list(range(len(q["queued"])))
+        assert q["scheduler_connected"] is False
+    log = held.log()
+    assert "database is locked" not in log and "Traceback" not in log
+
+
+def test_second_active_submission_of_a_spec_is_409_naming_the_first(held):
+    spec = tiny_spec(cells=12, h=[0.2])
+    with held.client(held.tokens["u5"]) as a, held.client(held.tokens["u6"]) as b:
+        first = a.post("/campaigns", json=spec)
+        assert first.status_code == 201
+        cid = first.json()["id"]
+        for client in (a, b):
+            r = client.post("/campaigns", json=spec)
+            assert r.status_code == 409 and r.json()["campaign_id"] == cid and cid in r.json()["detail"]
+        a.post(f"/campaigns/{cid}/cancel")
+        wait_state(a, cid, "cancelled", timeout=10)
+        assert b.post("/campaigns", json=spec).status_code == 201  # no longer active
+
+
+def test_cancel_queued_delete_and_resubmit(held):
+    with held.client(held.tokens["u4"]) as c:
+        cid = c.post("/campaigns", json=tiny_spec(cells=9, h=[0.3])).json()["id"]
+        assert c.delete(f"/campaigns/{cid}").status_code == 409  # active
+        r = c.post(f"/campaigns/{cid}/cancel")
+        assert r.status_code == 202 and r.json()["cancel_requested"]
+        camp = wait_state(c, cid, "cancelled", timeout=10)
+        assert camp["finished"] is not None
+        kinds = [(e["type"], e["data"].get("state")) for e in events(c, cid)]
+        assert kinds == [("submitted", "queued"), ("cancel_requested", None), ("state", "cancelled")]
+        assert c.post(f"/campaigns/{cid}/resubmit").status_code == 202
+        wait_state(c, cid, "queued", timeout=10)
+        c.post(f"/campaigns/{cid}/cancel")
+        wait_state(c, cid, "cancelled", timeout=10)
+        assert c.delete(f"/campaigns/{cid}").status_code == 204
+        assert c.get(f"/campaigns/{cid}").status_code == 404
+
+
+def test_queue_survives_a_restart_without_gaps(held):
+    with held.client(held.tokens["u2"]) as c:
+        before = c.get("/campaigns").json()["items"]
+    held.stop()
+    held.start(connected=False)
+    with held.client(held.tokens["u2"]) as c:
+        after = c.get("/campaigns").json()["items"]
+        assert [(x["id"], x["state"], x["seq"]) for x in after] == [(x["id"], x["state"], x["seq"]) for x in before]
+        for camp in after:
+            seqs = [e["seq"] for e in events(c, camp["id"])]
+            assert seqs == list(range(1, camp["seq"] + 1))
+
+
+def test_non_loopback_bind_needs_a_token(tmp_path):
+    r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", str(free_port()))
+    assert r.returncode == 2 and "refusing to bind" in r.stderr and len(r.stderr.strip().splitlines()) == 1
