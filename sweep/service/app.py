@@ -524,9 +524,12 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     @router.get("/health", response_model=m.Health, summary="service and scheduler health (no token needed)")
     async def health() -> m.Health:
-        h = dict(dispatcher().health)
+        d = dispatcher()
+        if not d.connected and d.health["lost_since"] is None:  # seen lost before the client task noticed
+            d.health["lost_since"] = time.time()
+        h = dict(d.health)
         h["lost_since"] = _dt(h["lost_since"])
-        h["connected"] = dispatcher().connected
+        h["connected"] = d.connected
         counts = {r["state"]: r["n"] for r in db().query("SELECT state, COUNT(*) AS n FROM campaigns GROUP BY state")}
         return m.Health(status="ok" if h["connected"] else "degraded", scheduler=m.SchedulerHealth(**h),
                         database="ok", campaigns=counts)

@@ -167,7 +167,7 @@ class Dispatcher:
         await self._heartbeat()
 
     async def _heartbeat(self) -> None:
-        info = await asyncio.wait_for(self.client.scheduler.identity(n_workers=-1), 10)
+        info = await asyncio.wait_for(self.client.scheduler.identity(n_workers=-1), 5)
         workers = info.get("workers", {})
         self.health.update(connected=True, workers=len(workers),
                            threads=sum(w.get("nthreads", 0) for w in workers.values()), lost_since=None)

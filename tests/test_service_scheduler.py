@@ -1,0 +1,69 @@
+"""Killing the dask scheduler mid-campaign: the campaign goes back to the queue (never failed), /health says
+so, and it finishes once a scheduler is back, with the same atlas as an uninterrupted run."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from sweep.spec import parse_spec, spec_hash
+from tests.test_service_restart import slow_spec
+from tests.test_service_support import (
+    DaskProcesses,
+    Service,
+    add_token,
+    assert_atlas_equal,
+    events,
+    reference_atlas,
+    wait_for,
+    wait_state,
+)
+from workers import status as st
+
+pytestmark = [pytest.mark.slow, pytest.mark.cluster]
+
+
+def test_losing_the_scheduler_requeues_and_finishes_later(tmp_path):
+    state = tmp_path / "state"
+    token = add_token(state, "alice")
+    spec = slow_spec()
+    store = state / "atlases" / f"{spec_hash(parse_spec(spec))}.zarr"
+    dask = DaskProcesses(tmp_path)
+    svc = Service(state, "--scheduler", dask.address)
+    try:
+        dask.start()
+        svc.start()
+        with svc.client(token) as c:
+            cid = c.post("/campaigns", json=spec).json()["id"]
+            t0 = time.monotonic()
+            while len([e for e in events(c, cid) if e["type"] == "unit"]) < 3:
+                assert time.monotonic() - t0 < 120, "the campaign did not progress"
+                time.sleep(0.1)
+            dask.kill()
+            camp = wait_state(c, cid, ("queued", "failed", "succeeded"), timeout=60)
+            assert camp["state"] == "queued", camp
+            health = wait_for(lambda: c.get("/health").json(), lambda h: h["status"] == "degraded", 30)
+            assert health["scheduler"]["connected"] is False and health["scheduler"]["lost_since"]
+            time.sleep(2)
+            assert c.get(f"/campaigns/{cid}").json()["state"] == "queued"  # stays queued, not failed
+
+            dask.start()
+            camp = wait_state(c, cid, "succeeded", timeout=180)
+            evs = events(c, cid)
+            health = c.get("/health").json()
+        assert health["status"] == "ok" and health["scheduler"]["reconnects"] >= 2
+        states = [e["data"]["state"] for e in evs if e["type"] == "state"]
+        assert states == ["running", "queued", "running", "succeeded"]
+        lost = next(e for e in evs if e["type"] == "state" and e["data"]["state"] == "queued")
+        assert "scheduler" in lost["data"]["reason"]
+        assert not any(e["data"]["failed"] for e in evs if e["type"] == "unit")
+        assert camp["progress"]["units_failed"] == 0
+        import xarray as xr
+
+        assert not np.any(xr.open_zarr(store)["status"].values == st.FAILED)
+        assert_atlas_equal(store, reference_atlas(spec))
+    finally:
+        svc.stop()
+        dask.stop()
