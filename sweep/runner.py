@@ -81,6 +81,7 @@ class CampaignResult:
     interrupted: bool = False
     stopped: bool = False
     torn_units: int = 0
+    units_lost: int = 0  # cancelled futures (scheduler lost, or cancelled from outside): left pending
     units: list[UnitResult] = field(default_factory=list)
 
     @property
@@ -277,8 +278,10 @@ class Campaign:
                 inflight.pop(fut.key, None)
                 if fut.status == "finished":
                     self._finish(unit, "finished", fut.result(), None, on_unit)
-                else:
-                    self._finish(unit, fut.status, None, _exception(fut), on_unit)
+                elif fut.status == "error":
+                    self._finish(unit, "error", None, _exception(fut), on_unit)
+                else:  # cancelled: not a failure of the unit; it stays pending for the next run
+                    self.result.units_lost += 1
                 fut.release()
                 self.result.wall_seconds = time.perf_counter() - t0
                 if _stopped(stop):
@@ -327,9 +330,11 @@ class Campaign:
                 if fut.status == "finished":
                     value = await fut
                     await asyncio.to_thread(self._finish, unit, "finished", value, None, on_unit)
-                else:
-                    exc = await fut.exception() if fut.status == "error" else None
-                    await asyncio.to_thread(self._finish, unit, fut.status, None, exc, on_unit)
+                elif fut.status == "error":
+                    exc = await fut.exception()
+                    await asyncio.to_thread(self._finish, unit, "error", None, exc, on_unit)
+                else:  # cancelled: stays pending
+                    self.result.units_lost += 1
                 fut.release()
                 if _stopped(stop):
                     self.result.stopped = True
@@ -413,7 +418,10 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
         link = getattr(client, "dashboard_link", None)
         campaign.say(f"dashboard: {link}" if link else "dashboard: not available")
         result = campaign.run(client, stop=stop, on_unit=on_unit)
-        if result.stopped:
+        if result.units_lost:
+            campaign.say(f"{result.units_lost} unit(s) were cancelled on the cluster and stay pending; "
+                         f"`sweep resume {os.fspath(campaign.path)}` computes them")
+        if result.stopped or result.units_lost:
             state = "stopped"
         _summary(campaign)
         return result

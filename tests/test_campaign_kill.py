@@ -138,3 +138,28 @@ def test_a_second_concurrent_run_is_refused(tmp_path):
     finally:
         kill_tree(first)
     assert not (path / st_store.LOCK_NAME).exists()
+
+
+def test_ctrl_c_stops_cleanly_and_resume_continues(tmp_path, reference):
+    spec = long_spec(tmp_path / "atlas.zarr")
+    path = Path(spec["run"]["store"])
+    plan = make_plan(parse_spec(spec))
+    spec_file = write_spec(tmp_path / "spec.json", spec)
+    cmd = sweep_cmd("run", str(spec_file), "--workers", "2", "--dashboard", "none", "--no-progress")
+    driver = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        wait_for(lambda: _done(plan, path) >= 2, timeout=120, interval=0.03, what="2 committed units")
+        os.killpg(driver.pid, signal.SIGINT)  # what a terminal does on Ctrl-C: the whole process group
+        _, err = driver.communicate(timeout=60)
+    finally:
+        kill_tree(driver)
+    assert driver.returncode == 130, err
+    assert "continue with `sweep resume" in err
+    assert not (path / st_store.LOCK_NAME).exists()  # released
+    scan = st_store.scan(plan, path)
+    assert (scan.states == PENDING).any(), "the campaign finished before the interrupt"
+    proc = run_sweep("resume", str(path), "--workers", "2", "--dashboard", "none", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "stale lock" not in proc.stderr
+    assert_atlas_equal(sweep.open_atlas(path).load(), reference)
