@@ -1,0 +1,79 @@
+"""schemathesis against the generated OpenAPI schema of a real `sweep serve`: no server errors, and every
+response conforms to the schema (status code, content type, headers, body)."""
+
+from __future__ import annotations
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+from tests.test_service_support import Service, add_token, free_port, tiny_spec
+
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
+          response_schema_conformance]
+
+
+@pytest.fixture(scope="module")
+def fuzz_service(tmp_path_factory):
+    state = tmp_path_factory.mktemp("fuzz-state")
+    token = add_token(state, "fuzz")
+    # nothing computes (the scheduler is unreachable): generated specs only queue, up to the caps
+    service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-points", "2000",
+                      "--max-cells", "20", "--user-max-queued", "5")
+    service.token = token
+    try:
+        service.start(connected=False)
+        yield service
+    finally:
+        service.stop()
+
+
+@pytest.fixture(scope="module")
+def api_schema(fuzz_service):
+    return schemathesis.openapi.from_url(fuzz_service.url + "/openapi.json")
+
+
+def test_api_conforms_to_its_schema(api_schema, fuzz_service):
+    # (schemathesis.pytest.from_fixture does not work with pytest 9: each operation runs its own hypothesis test)
+    headers = {"Authorization": f"Bearer {fuzz_service.token}"}
+    import httpx
+
+    with httpx.Client(base_url=fuzz_service.url + "/v1", headers=headers) as c:  # campaigns for the lists to show
+        for cells in (8, 9):
+            assert c.post("/campaigns", json=tiny_spec(cells=cells)).status_code == 201
+        c.post(f"/campaigns/{c.get('/campaigns').json()['items'][0]['id']}/cancel")
+    operations = [result.ok() for result in api_schema.get_all_operations()]
+    assert len(operations) >= 12
+    for operation in operations:
+        @given(case=operation.as_strategy())
+        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def check(case):
+            case.call_and_validate(headers=headers, checks=CHECKS)
+
+        check()
+    log = fuzz_service.log()
+    assert "Traceback" not in log and "database is locked" not in log
+
+
+def test_the_schema_uses_the_spec_models(api_schema, fuzz_service):
+    import httpx
+
+    doc = httpx.get(fuzz_service.url + "/openapi.json").json()
+    body = doc["paths"]["/v1/campaigns"]["post"]["requestBody"]["content"]
+    assert body["application/json"]["schema"]["$ref"] == "#/components/schemas/CampaignSpec"
+    from sweep.spec import CampaignSpec
+
+    spec_schema = CampaignSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+    assert doc["components"]["schemas"]["CampaignSpec"]["properties"] == spec_schema["properties"]
+    for path in doc["paths"].values():
+        for op in path.values():
+            for code, resp in op["responses"].items():
+                if int(code) >= 400:
+                    assert list(resp["content"]) == ["application/problem+json"]
