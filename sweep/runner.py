@@ -364,11 +364,21 @@ def make_local_cluster(workers: int | None = None, *, dashboard_address: str | N
     for k, v in BLAS_ENV.items():
         os.environ.setdefault(k, v)
     n = workers or os.cpu_count() or 1
+    # Ctrl-C in a terminal reaches the whole process group: the worker processes ignore SIGINT (inherited
+    # at spawn; Python keeps an ignored SIGINT ignored), so that only the driver stops, and stops them.
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=dashboard_address,
                             silence_logs=logging.ERROR, env=dict(BLAS_ENV))
     except Exception as exc:
         raise ClusterError(f"could not start a local dask cluster of {n} workers: {exc}") from exc
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _connect(scheduler: str, timeout: float = 20.0):
@@ -427,6 +437,7 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
         return result
     except KeyboardInterrupt:
         state = "interrupted"
+        campaign._close_bar()
         campaign.say(f"interrupted; continue with `sweep resume {os.fspath(campaign.path)}`")
         raise
     except BaseException:
