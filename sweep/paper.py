@@ -48,7 +48,7 @@ PAPER_OMEGA = 0.37
 EPS = 0.02
 # --quick: every {start, stop, num} axis keeps every QUICK["stride"]-th point, lattices have QUICK["cells"] cells
 QUICK = {"stride": 5, "cells": 20}
-SIM = {"full": {"T": 100.0, "samples": 401}, "quick": {"T": 60.0, "samples": 121}}
+SIM = {"full": {"T": 200.0, "samples": 401}, "quick": {"T": 100.0, "samples": 201}}
 
 
 # --------------------------------------------------------------------------- specs
@@ -62,7 +62,8 @@ def builtin_spec(name: str) -> dict:
 
 def quick_variant(spec: dict) -> dict:
     """The same spec at lower resolution: num -> (num - 1) // stride + 1 on every {start, stop, num} axis
-    (so the grid keeps every stride-th point of the full one), and ``QUICK["cells"]`` cells."""
+    (the built-in specs have num - 1 divisible by the stride, so the quick grid is every stride-th point of
+    the full one), and at most ``QUICK["cells"]`` cells."""
     out = json.loads(json.dumps(spec))
     for value in out["grid"].values():
         if isinstance(value, dict) and "num" in value:
@@ -102,6 +103,7 @@ class FigureRecord:
     files: list[str]
     params: dict = field(default_factory=dict)
     sources: list[str] = field(default_factory=list)
+    drawn: dict = field(default_factory=dict, repr=False)  # what was handed to matplotlib, for the tests
 
 
 def _save(fig, outdir: Path, stem: str) -> list[str]:
@@ -183,7 +185,7 @@ def _rel(path: Path, outdir: Path) -> str:
 def fig2(outdir: Path, *, cells: int) -> FigureRecord:
     cases = [dict(omega=0.0, c1=PAPER_C1, h=0.0, gamma=0.0), dict(omega=0.0, c1=PAPER_C1, h=0.05, gamma=0.04),
              dict(omega=PAPER_OMEGA, c1=PAPER_C1, h=0.05, gamma=0.04)]
-    fig, _ = plots.zero_spectrum_figure(cases, cells=cells, labels="abc")
+    fig, drawn = plots.zero_spectrum_figure(cases, cells=cells, labels="abc")
     plots._footer(fig, None, None, "Dots: eigenvalues of the finite lattice's linearization at ψ = 0; bands: "
                   "eq:essential_spectrum; circles: eq:edge_eigs_zero, λ = −Γ ± sqrt(h² − ω²).")
     return FigureRecord("fig2", "Fig. 2: spectrum of the linearization about the zero state",
@@ -193,7 +195,8 @@ def fig2(outdir: Path, *, cells: int) -> FigureRecord:
                         "essential spectrum leaves the line Re λ = −Γ.",
                         _save(fig, outdir, "fig2_zero_spectrum"),
                         {"c1": PAPER_C1, "c2": 1.0, "cells": cells, "boundary": "paper"},
-                        ["workers.lattice.linearization_dense at ψ = 0", "workers.closed_forms"])
+                        ["workers.lattice.linearization_dense at ψ = 0", "workers.closed_forms"],
+                        {"cases": cases, "panels": drawn})
 
 
 def fig3(outdir: Path, stores: dict, tol: float) -> FigureRecord:
@@ -214,7 +217,8 @@ def fig3(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         {"c1": PAPER_C1, "c2": 1.0, "cells": int(cons.attrs.get("lattice_cells", 0)),
                          "stability tolerance": tol, "omega": _axis_text(cons.omega.values),
                          "panels": [plots.panel_label(c["branch"], c["gamma"], c["h"]) for c in CASES]},
-                        [_rel(stores["paper_fig3_conservative"], outdir), _rel(stores["paper_fig3_driven"], outdir)])
+                        [_rel(stores["paper_fig3_conservative"], outdir), _rel(stores["paper_fig3_driven"], outdir)],
+                        {"panels": drawn})
 
 
 def fig4(outdir: Path, stores: dict) -> FigureRecord:
@@ -230,6 +234,7 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
     fig = Figure(figsize=(12.5, 10.0), layout="constrained")
     axes = fig.subplots(3, 3)
     checks = []
+    states = []
     for row, case in zip(axes, CASES):
         state = solve_point(PAPER_OMEGA, PAPER_C1, case["h"], case["gamma"], case["branch"], cells=lat["cells"],
                             c2=lat["c2"], boundary=lat["boundary"])
@@ -238,6 +243,7 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
                 ax.text(0.5, 0.5, f"no state (status {state.status})", ha="center", transform=ax.transAxes)
             continue
         plot_state(state, axes=row)
+        states.append(state)
         row[0].set_title(f"({case['label']}) " + plots.panel_label(case["branch"], case["gamma"], case["h"],
                                                                    c1=PAPER_C1, omega=PAPER_OMEGA), fontsize=9,
                          loc="left")
@@ -254,7 +260,8 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
                         + "; ".join(checks) + ".",
                         _save(fig, outdir, "fig4_states"),
                         {"omega": PAPER_OMEGA, "c1": PAPER_C1, **lat},
-                        ["workers.states.solve_point (as `sweep point`)", "sweep.plot_state.plot_state"])
+                        ["workers.states.solve_point (as `sweep point`)", "sweep.plot_state.plot_state"],
+                        {"states": states, "axes": axes})
 
 
 def fig5(outdir: Path, stores: dict, tol: float) -> FigureRecord:
@@ -278,7 +285,8 @@ def fig5(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         {"omega": _axis_text(cons.omega.values), "c1": _axis_text(cons.c1.values),
                          "cells": int(cons.attrs.get("lattice_cells", 0)), "stability tolerance": tol,
                          "localization threshold": plots.LOCALIZATION_THRESHOLD},
-                        [_rel(stores["paper_fig5_conservative"], outdir), _rel(stores["paper_fig5_driven"], outdir)])
+                        [_rel(stores["paper_fig5_conservative"], outdir), _rel(stores["paper_fig5_driven"], outdir)],
+                        {"panels": drawn})
 
 
 def fig6(outdir: Path, sims: dict, sim: dict, cells: int) -> FigureRecord:
@@ -291,13 +299,14 @@ def fig6(outdir: Path, sims: dict, sim: dict, cells: int) -> FigureRecord:
     fig = Figure(figsize=(10.5, 11.0), layout="constrained")
     axes = fig.subplots(3, 2)
     notes = []
+    meshes = {}
     for row, case in zip(axes, CASES):
         pair = [sims[(case["label"], m)] for m in ("reduced", "kg")]
         vmax = max(float(np.nanmax(ds.amplitude.values)) for ds in pair)
         for k, (ax, ds, model) in enumerate(zip(row, pair, ("reduced", "kg"))):
             letter = "abcdef"[2 * CASES.index(case) + k]
             name = "reduced SSH lattice" if model == "reduced" else f"Klein–Gordon chain, ε = {EPS:g}"
-            plot_spacetime(ds, ax=ax, vmax=vmax,
+            meshes[(case["label"], model)] = plot_spacetime(ds, ax=ax, vmax=vmax,
                            title=f"({letter}) {name}\n" + plots.panel_label(case["branch"], case["gamma"], case["h"],
                                                                           c1=PAPER_C1, omega=PAPER_OMEGA))
             save_dataset(ds, outdir / "simulations" / f"case_{case['label']}_{model}.zarr")
@@ -311,7 +320,8 @@ def fig6(outdir: Path, sims: dict, sim: dict, cells: int) -> FigureRecord:
                         {"omega": PAPER_OMEGA, "c1": PAPER_C1, "eps": EPS, "T": sim["T"], "cells": cells,
                          "perturbation": "eigenmode, amplitude 1e-3"},
                         ["sweep.simulate.simulate (as `sweep simulate`)", "sweep.plot_dynamics.plot_spacetime",
-                         "simulations/*.zarr"])
+                         "simulations/*.zarr"],
+                        {"meshes": meshes, "datasets": sims})
 
 
 def extra_branches(outdir: Path, stores: dict, tol: float) -> FigureRecord:
@@ -341,7 +351,8 @@ def extra_branches(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         f"{diff:.1e} (PHYSICS.md §3).",
                         _save(fig, outdir, "extra_branches"),
                         {"gamma": 0.04, "h": "±0.05", "branch": "±1", "stability tolerance": tol},
-                        [_rel(stores["paper_fig5_driven"], outdir)])
+                        [_rel(stores["paper_fig5_driven"], outdir)],
+                        {"panels": drawn, "selections": sels})
 
 
 def extra_chart(outdir: Path, stores: dict, tol: float) -> FigureRecord:
@@ -357,7 +368,8 @@ def extra_chart(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         {"nu": _axis_text(ds.omega.values), "c1": _axis_text(ds.c1.values),
                          "cells": int(ds.attrs.get("lattice_cells", 0)), "stability tolerance": tol,
                          "imaginary-part tolerance": plots.IMAG_TOL},
-                        [_rel(stores["paper_chart_conservative"], outdir)])
+                        [_rel(stores["paper_chart_conservative"], outdir)],
+                        {"chart": d})
 
 
 def _axis_text(values) -> str:
