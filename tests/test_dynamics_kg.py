@@ -43,6 +43,24 @@ def test_saba_coefficients_are_consistent():
     assert_allclose(c, [0.5 - np.sqrt(3) / 6, np.sqrt(3) / 3, 0.5 - np.sqrt(3) / 6], atol=1e-15)  # Laskar-Robutel
 
 
+def test_series_of_the_sine_is_exact_to_round_off():
+    """The kernel sums u - sin u as a series for |u| <= SERIES_MAX (np.sin beyond): the full sine,
+    against the series in exact rational arithmetic (14 terms: the remainder is below 1e-30)."""
+    from fractions import Fraction
+    from math import factorial
+
+    u = np.linspace(-kg.SERIES_MAX, kg.SERIES_MAX, 401)
+    x2 = u * u
+    p = np.zeros_like(u)
+    for c in kg._SERIES[::-1]:
+        p = p * x2 + c
+    series = u * x2 * p
+    exact = np.array([float(sum(Fraction(-1) ** k * Fraction(x) ** (2 * k + 3) / factorial(2 * k + 3)
+                                for k in range(14))) for x in u])
+    assert np.all(np.abs(series - exact) <= 4e-16 * np.abs(exact))
+    assert_allclose(u - series, np.sin(u), rtol=0, atol=2e-16)
+
+
 def test_kernel_solves_eq_nondim_against_dop853():
     """Large, non-perturbative data (the full sine matters), damping, drive, open chain: the compiled
     splitting converges at second order to DOP853 at tight tolerance on the same right-hand side."""

@@ -25,16 +25,20 @@ Celest. Mech. 80, 39 (2001)). The chain is written as u'' = -u + g(u, u', t) wit
     g = u - [1 - 2 eps^2 h cos(Omega t)] sin u + eps^2 (K u - (c1 + c2) u) - eps^2 Gamma u',
 
 of relative size O(eps^2) for u = O(eps). The harmonic rotation u'' = -u (with t advancing) is solved
-exactly; the "kick" u'' = g at frozen (u, t), damping included, is solved exactly too
-(u' <- u' e^{-c tau} + g (1 - e^{-c tau}) / c with c = eps^2 Gamma). SABA_n puts the n kicks at the
-Gauss-Legendre nodes of each step with the Gauss weights; its error is O(eps^2 dt^(2n) + eps^4 dt^2)
-instead of the O(dt^4) of RK4 with the O(1) fast frequency. That matters here: a phase error delta in
+exactly; the "kick", in which only u' moves (du'/dt = g with u and t frozen, damping included), is
+solved exactly too: u' <- u' e^{-c tau} + g_0 (1 - e^{-c tau}) / c with c = eps^2 Gamma and g_0 the
+undamped part of g. SABA_n puts the n kicks at the Gauss-Legendre nodes of each step with the Gauss
+weights; its error is O(eps^2 dt^(2n) + eps^4 dt^2) instead of the O(dt^4) of RK4 with the O(1) fast
+frequency (at the default step the second term dominates: the measured error is O(dt^2) with a small
+constant, an envelope error of about 4e-6 over t = 5e5 at eps = 0.02). That matters: a phase error delta in
 the fast frequency shifts the slow detuning by 2 delta / eps^2, so at eps = 0.02 a generic fixed-step
 scheme needs a tiny step. The loop is compiled with numba (``cache=True``), with the output decimated on
 the fly (u and u' stored only at the sample times).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -48,6 +52,7 @@ __all__ = [
     "integrate_kg",
     "DEFAULT_DT",
     "DEFAULT_ORDER",
+    "SERIES_MAX",
 ]
 
 DEFAULT_DT = 0.25  # fast time step (the fast period is 2 pi); see tests/benchmarks/bench_kg.py
@@ -129,17 +134,30 @@ def kg_force(u: np.ndarray, v: np.ndarray, t: float, params: KGParameters) -> np
 
 
 # --------------------------------------------------------------------------- compiled kernel
+SERIES_MAX = 0.5  # |u| up to which sin u is summed as a series (to below 1e-19 relative), np.sin beyond
+# (u - sin u) / u^3 = sum_k (-1)^k u^(2k) / (2k + 3)!, k = 0..6; the first term left out is u^17 / 17!
+_SERIES = tuple((-1) ** k / math.factorial(2 * k + 3) for k in range(7))
+
+
 def _kernel():
     from numba import njit
 
-    @njit(cache=True, fastmath=False)
-    def run(u, v, t0, dt, steps_per_sample, samples, kappa, diag, eps2, damping, hdrive, big_omega,
+    c0, c1, c2, c3, c4, c5, c6 = _SERIES
+    umax = SERIES_MAX
+
+    # fastmath without nnan/ninf: a blow-up still ends in NaN/inf, and the polynomial may be contracted
+    @njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+    def run(u, v, t0, dt, steps_per_sample, samples, kappa, diag, eps2, hdrive, big_omega,
             rot_cos, rot_sin, kick_decay, kick_gain, nodes, out_u, out_v):
         """Advance (u, v) by ``samples`` blocks of ``steps_per_sample`` SABA steps, storing each block's end.
 
         rot_cos/rot_sin: rotations of the n + 1 sub-steps, with index n + 1 the merged last + first
         rotation between consecutive steps; kick_decay/kick_gain: exact damped kick of each node;
         nodes: kick times within a step (fractions of dt).
+
+        The on-site force u - D sin u = (1 - D) u + D (u - sin u) is summed with the series of
+        u - sin u where |u| <= umax (branch-free, so the loop vectorizes; exact to round-off, and without
+        the cancellation of u - sin u) and with np.sin elsewhere: the full sine either way.
         """
         m = u.size
         nk = nodes.size
@@ -157,13 +175,23 @@ def _kernel():
                 for i in range(nk):
                     t = tstep + nodes[i] * dt
                     drive = 1.0 - 2.0 * eps2 * hdrive * np.cos(big_omega * t)
+                    lin = 1.0 - drive
+                    amax = 0.0
                     for j in range(m):
-                        ku = diag[j] * u[j]
-                        if j > 0:
-                            ku += kappa[j - 1] * u[j - 1]
-                        if j < m - 1:
-                            ku += kappa[j] * u[j + 1]
-                        g[j] = u[j] - drive * np.sin(u[j]) + eps2 * ku
+                        x = u[j]
+                        x2 = x * x
+                        p = (((((c6 * x2 + c5) * x2 + c4) * x2 + c3) * x2 + c2) * x2 + c1) * x2 + c0
+                        g[j] = (lin + eps2 * diag[j]) * x + drive * (x * x2 * p)
+                        amax = max(amax, abs(x))
+                    if amax > umax:
+                        for j in range(m):
+                            x = u[j]
+                            if abs(x) > umax:
+                                g[j] = x - drive * np.sin(x) + eps2 * diag[j] * x
+                    for j in range(m - 1):
+                        g[j] += eps2 * kappa[j] * u[j + 1]
+                    for j in range(1, m):
+                        g[j] += eps2 * kappa[j - 1] * u[j - 1]
                     a, b = kick_decay[i], kick_gain[i]
                     for j in range(m):
                         v[j] = a * v[j] + b * g[j]
@@ -249,7 +277,7 @@ def integrate_kg(u0: np.ndarray, v0: np.ndarray, params: KGParameters, t_end: fl
         n = min(chunk, intervals - done)
         t0 = done * span
         # the kernel counts steps from 0 in each call; t0 is the exact start of the chunk
-        run(u, v, t0, step, steps_per_sample, n, params.kappa, params.diag, params.eps2, damping, params.h,
+        run(u, v, t0, step, steps_per_sample, n, params.kappa, params.diag, params.eps2, params.h,
             params.drive_frequency, rot_cos, rot_sin, decay, gain, nodes,
             out_u[1 + done: 1 + done + n], out_v[1 + done: 1 + done + n])
         done += n
