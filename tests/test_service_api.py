@@ -25,6 +25,7 @@ from tests.test_service_support import (
     reference_atlas,
     sweep,
     tiny_spec,
+    wait_for,
     wait_state,
 )
 
@@ -200,7 +201,7 @@ def test_cancel_running_then_resubmit_completes(svc, alice):
 
 
 def test_auth(svc, alice, bob, root):
-    cid = alice.get("/campaigns").json()["items"][0]["id"]
+    cid = alice.post("/campaigns", json=tiny_spec(cells=8, h=[0.09])).json()["id"]
     with svc.client() as anon:
         r = anon.get("/campaigns")
         assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer")
@@ -293,3 +294,28 @@ def test_tokens_never_logged(svc):
     for user, token in svc.tokens.items():
         assert token not in log, f"the token of {user} is in the log"
         assert token[len("swp_"):][:12] not in log
+
+
+def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
+    def slow(h: float) -> dict:
+        spec = tiny_spec(cells=8, h=[h], c1={"start": 0.15, "stop": 0.75, "num": 8})
+        spec["run"].update(c1_per_unit=1, window=1)
+        return spec
+
+    wait_for(lambda: root.get("/queue").json(), lambda q: not q["running"] and not q["queued"], 120)
+    a1 = alice.post("/campaigns", json=slow(0.071)).json()["id"]
+    a2 = alice.post("/campaigns", json=slow(0.072)).json()["id"]
+    a3 = alice.post("/campaigns", json=slow(0.073), params={"priority": 5}).json()["id"]
+    b1 = bob.post("/campaigns", json=slow(0.074)).json()["id"]
+    t0 = time.monotonic()
+    while True:
+        q = root.get("/queue").json()
+        owners = [e["owner"] for e in q["running"]]
+        assert len(owners) <= 2 and all(owners.count(u) <= 1 for u in owners), q["running"]
+        states = {cid: root.get(f"/campaigns/{cid}").json() for cid in (a1, a2, a3, b1)}
+        if all(c["state"] == "succeeded" for c in states.values()):
+            break
+        assert time.monotonic() - t0 < 180, {k: v["state"] for k, v in states.items()}
+        time.sleep(0.1)
+    started = {cid: c["started"] for cid, c in states.items()}
+    assert started[a1] < started[b1] < started[a3] < started[a2]  # bob is not behind alice's queue; priority
