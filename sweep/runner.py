@@ -425,8 +425,8 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
 
                 cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
                 own_client = client = Client(cluster)
-        link = getattr(client, "dashboard_link", None)
-        campaign.say(f"dashboard: {link}" if link else "dashboard: not available")
+        off = cluster is not None and dashboard_address is None
+        campaign.say(f"dashboard: {'off' if off else _dashboard(client)}")
         result = campaign.run(client, stop=stop, on_unit=on_unit)
         if result.units_lost:
             campaign.say(f"{result.units_lost} unit(s) were cancelled on the cluster and stay pending; "
@@ -455,6 +455,15 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
                 cluster.close(timeout=10)
             except Exception:
                 pass
+
+
+def _dashboard(client) -> str:
+    try:
+        if "dashboard" not in client.scheduler_info().get("services", {}):
+            return "off"
+        return client.dashboard_link
+    except Exception:
+        return "not available"
 
 
 def _summary(campaign: Campaign) -> None:

@@ -146,3 +146,27 @@ def test_python_api_stop_event_callback_and_resume(small_spec, tmp_path):
     assert isinstance(ds, xr.Dataset)
     assert_atlas_equal(ds.load(), reference_atlas(small_spec))
     assert sweep.run(small_spec, client=None, workers=1, progress=False) == result.store  # complete: no cluster
+
+
+def test_asynchronous_driver_on_an_event_loop(small_spec):
+    """Campaign.arun with an asynchronous Client on the caller's loop (what a service does)."""
+    import asyncio
+
+    from distributed import Client, LocalCluster
+
+    from sweep.runner import Campaign
+
+    seen = []
+
+    async def main():
+        async with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                asynchronous=True) as cluster, Client(cluster, asynchronous=True) as client:
+            campaign = await asyncio.to_thread(Campaign(parse_spec(small_spec), progress=False, say=None).prepare)
+            try:
+                return await campaign.arun(client, on_unit=lambda r: seen.append(r.unit.name))
+            finally:
+                await asyncio.to_thread(campaign.close)
+
+    result = asyncio.run(main())
+    assert result.units_computed == 6 and len(seen) == 6 and not result.stopped
+    assert_atlas_equal(sweep.open_atlas(small_spec["run"]["store"]).load(), reference_atlas(small_spec))
