@@ -16,7 +16,8 @@ What it measures (printed, one line each):
    that is at least as accurate as the splitting on [0, T_short]; its time on that span, extrapolated
    linearly to T = 100 (the work per unit time of a fixed-tolerance run does not change along the run),
    and, with ``--full``, measured over the whole run;
-4. the speed ratio at matched accuracy.
+4. the speed ratio at matched accuracy, in wall time and in this process's CPU time (on a shared,
+   loaded machine the CPU time is the fair measure; both are printed).
 
 The error measure is max over output times and sites of |psi - psi_ref| / max |psi_ref|, psi the
 demodulated envelope of ``workers.dynamics_kg.demodulate``. Both errors grow about linearly in t (phase
@@ -47,11 +48,25 @@ def envelope_error(psi, ref) -> float:
     return float(np.max(np.abs(psi - ref)) / np.max(np.abs(ref)))
 
 
+class Clock:
+    """Wall time and this process's CPU time (the CPU time is what to compare on a loaded, shared machine)."""
+
+    def __enter__(self):
+        self.w0, self.c0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.w0
+        self.cpu = time.process_time() - self.c0
+
+    def __str__(self):
+        return f"{self.wall:.2f} s wall / {self.cpu:.2f} s CPU"
+
+
 def run_splitting(u0, v0, params, t_end, samples, dt):
-    t0 = time.perf_counter()
-    t, u, v, info = kg.integrate_kg(u0, v0, params, t_end, samples, dt=dt)
-    wall = time.perf_counter() - t0
-    return kg.demodulate(u, v, t, params), wall, info
+    with Clock() as clock:
+        t, u, v, info = kg.integrate_kg(u0, v0, params, t_end, samples, dt=dt)
+    return kg.demodulate(u, v, t, params), clock, info
 
 
 def run_dop853(u0, v0, params, t_end, samples, rtol):
@@ -61,13 +76,12 @@ def run_dop853(u0, v0, params, t_end, samples, rtol):
         return np.concatenate([y[m:], kg.kg_force(y[:m], y[m:], t, params)])
 
     t_eval = np.linspace(0.0, t_end, samples)
-    t0 = time.perf_counter()
-    sol = solve_ivp(rhs, (0.0, t_end), np.concatenate([u0, v0]), method="DOP853", rtol=rtol, atol=rtol * 1e-3,
-                    t_eval=t_eval)
-    wall = time.perf_counter() - t0
+    with Clock() as clock:
+        sol = solve_ivp(rhs, (0.0, t_end), np.concatenate([u0, v0]), method="DOP853", rtol=rtol,
+                        atol=rtol * 1e-3, t_eval=t_eval)
     if sol.status != 0:
         raise RuntimeError(sol.message)
-    return kg.demodulate(sol.y[:m].T, sol.y[m:].T, t_eval, params), wall, sol.nfev
+    return kg.demodulate(sol.y[:m].T, sol.y[m:].T, t_eval, params), clock, sol.nfev
 
 
 def main() -> None:
@@ -91,57 +105,57 @@ def main() -> None:
     print(f"numba kernel load/compile (first call, cache=True): {time.perf_counter() - t0:.2f} s")
 
     # 1. the full run, and its self-convergence
-    full, wall_full, info = run_splitting(u0, v0, params, t_full, samples_full, args.dt)
-    print(f"splitting SABA_{info['order']} dt = {info['dt']:.4g}, {info['steps']:.3g} steps, full run: "
-          f"{wall_full:.2f} s wall")
-    half, wall_half, _ = run_splitting(u0, v0, params, t_full, samples_full, args.dt / 2)
+    full, c_full, info = run_splitting(u0, v0, params, t_full, samples_full, args.dt)
+    print(f"splitting SABA_{info['order']} dt = {info['dt']:.4g}, {info['steps']:.3g} steps, full run: {c_full}")
+    half, _, _ = run_splitting(u0, v0, params, t_full, samples_full, args.dt / 2)
     quarter, _, _ = run_splitting(u0, v0, params, t_full, samples_full, args.dt / 4)
     e_half, e_quarter = envelope_error(full, quarter), envelope_error(half, quarter)
     print(f"  full-run envelope error (vs dt/4): dt {e_half:.2e}, dt/2 {e_quarter:.2e} "
           f"(ratio {e_half / e_quarter:.2f}; 5 for an O(dt^2) error, so the dt error is ~{e_half * 16 / 15:.2e})")
 
     # 2. independent reference on the short span
-    ref, wall_ref, nfev_ref = run_dop853(u0, v0, params, t_short, samples_short, 1e-12)
-    print(f"reference DOP853 rtol 1e-12 on T <= {T_SHORT:g}: {wall_ref:.1f} s, {nfev_ref} evaluations")
-    short, wall_short, _ = run_splitting(u0, v0, params, t_short, samples_short, args.dt)
+    ref, c_ref, nfev_ref = run_dop853(u0, v0, params, t_short, samples_short, 1e-12)
+    print(f"reference DOP853 rtol 1e-12 on T <= {T_SHORT:g}: {c_ref}, {nfev_ref} evaluations")
+    short, c_short, _ = run_splitting(u0, v0, params, t_short, samples_short, args.dt)
     mid = samples_short // 2
     e_split = envelope_error(short, ref)
     e_split_mid = envelope_error(short[: mid + 1], ref[: mid + 1])
-    print(f"splitting on T <= {T_SHORT:g}: {wall_short:.3f} s, envelope error {e_split:.2e} "
+    print(f"splitting on T <= {T_SHORT:g}: {c_short}, envelope error {e_split:.2e} "
           f"(at T <= {T_SHORT / 2:g}: {e_split_mid:.2e})")
 
     # 3. DOP853 at matched accuracy: the first rung at least as accurate, and the one before it
     rungs = []
     for rtol in RTOLS:
-        psi, wall, nfev = run_dop853(u0, v0, params, t_short, samples_short, rtol)
+        psi, clock, nfev = run_dop853(u0, v0, params, t_short, samples_short, rtol)
         err = envelope_error(psi, ref)
         err_mid = envelope_error(psi[: mid + 1], ref[: mid + 1])
-        print(f"DOP853 rtol {rtol:.0e} on T <= {T_SHORT:g}: {wall:.2f} s, {nfev} evaluations, envelope error "
+        print(f"DOP853 rtol {rtol:.0e} on T <= {T_SHORT:g}: {clock}, {nfev} evaluations, envelope error "
               f"{err:.2e} (at T <= {T_SHORT / 2:g}: {err_mid:.2e})")
-        rungs.append((rtol, wall, err))
+        rungs.append((rtol, clock, err))
         if err <= e_split:
             break
-    rtol, wall, err = rungs[-1]
+    rtol, clock, err = rungs[-1]
     if err > e_split:
         print("no rtol in the ladder matched the splitting's accuracy")
         return
     scale = T_FULL / T_SHORT
-    print(f"matched accuracy: DOP853 rtol {rtol:.0e} (error {err:.2e} <= splitting {e_split:.2e}): "
-          f"{wall:.2f} s on T <= {T_SHORT:g}, extrapolated to T = {T_FULL:g}: {wall * scale:.0f} s; "
-          f"SPEED RATIO {wall * scale / wall_full:.0f}x (same short span: {wall / wall_short:.0f}x)")
+    print(f"matched accuracy: DOP853 rtol {rtol:.0e} (error {err:.2e} <= splitting {e_split:.2e}), extrapolated "
+          f"to T = {T_FULL:g}: {clock.wall * scale:.0f} s wall / {clock.cpu * scale:.0f} s CPU")
+    print(f"SPEED RATIO vs the splitting's full run: {clock.wall * scale / c_full.wall:.0f}x wall, "
+          f"{clock.cpu * scale / c_full.cpu:.0f}x CPU")
     if len(rungs) > 1:
-        r0, w0, e0 = rungs[-2]
-        # cost at exactly the splitting's error, interpolating log(wall) in log(error) between the rungs
+        r0, c0, e0 = rungs[-2]
+        # cost at exactly the splitting's error, interpolating log(CPU) in log(error) between the rungs
         x = (np.log(e_split) - np.log(e0)) / (np.log(err) - np.log(e0))
-        w_match = float(np.exp(np.log(w0) + x * (np.log(wall) - np.log(w0))))
+        cpu_match = float(np.exp(np.log(c0.cpu) + x * (np.log(clock.cpu) - np.log(c0.cpu))))
         print(f"  lower bound: DOP853 rtol {r0:.0e} (error {e0:.2e}, less accurate than the splitting) "
-              f"extrapolated {w0 * scale:.0f} s: {w0 * scale / wall_full:.0f}x; interpolated to the same "
-              f"error {e_split:.2e}: {w_match * scale:.0f} s: {w_match * scale / wall_full:.0f}x")
+              f"extrapolated {c0.cpu * scale:.0f} s CPU: {c0.cpu * scale / c_full.cpu:.0f}x; interpolated to "
+              f"the same error {e_split:.2e}: {cpu_match * scale:.0f} s CPU: {cpu_match * scale / c_full.cpu:.0f}x")
     if args.full:
-        psi, wall_dop_full, nfev = run_dop853(u0, v0, params, t_full, samples_full, rtol)
-        print(f"DOP853 rtol {rtol:.0e} full run: {wall_dop_full:.0f} s ({nfev} evaluations), envelope difference "
-              f"to the splitting at dt/4: {envelope_error(psi, quarter):.2e}; "
-              f"SPEED RATIO measured: {wall_dop_full / wall_full:.0f}x")
+        psi, c_dop, nfev = run_dop853(u0, v0, params, t_full, samples_full, rtol)
+        print(f"DOP853 rtol {rtol:.0e} full run: {c_dop} ({nfev} evaluations), envelope difference to the "
+              f"splitting at dt/4: {envelope_error(psi, quarter):.2e}; SPEED RATIO measured: "
+              f"{c_dop.wall / c_full.wall:.0f}x wall, {c_dop.cpu / c_full.cpu:.0f}x CPU")
 
 
 if __name__ == "__main__":
