@@ -95,3 +95,23 @@ def test_simulate_api_rejects_bad_input_as_value_error():
 
     with pytest.raises(ValueError, match="`samples`"):
         simulate(omega=0.37, c1=0.6, samples=0, cells=4)
+
+
+def test_plot_spacetime_returns_the_artist_on_the_given_axes(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from sweep.plot_dynamics import plot_spacetime, save_spacetime
+    from sweep.simulate import simulate
+
+    ds = simulate(omega=0.37, c1=0.6, cells=4, T=2.0, samples=5)
+    fig = Figure()
+    ax = fig.subplots()
+    mesh = plot_spacetime(ds, ax=ax, vmax=2.0, title="panel")
+    assert mesh.axes is ax and ax.get_title() == "panel"
+    assert mesh.get_clim() == (0.0, 2.0)
+    np.testing.assert_allclose(mesh.get_array().reshape(5, 7), ds["amplitude"].values)
+    save_spacetime(ds, tmp_path / "s.pdf")
+    assert (tmp_path / "s.pdf").read_bytes()[:4] == b"%PDF"

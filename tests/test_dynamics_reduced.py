@@ -119,3 +119,22 @@ def test_eigenmode_perturbation_grows_at_re_lambda(params, T, integrator, pair):
     rate, t0, t1 = fit_growth_rate(ds["T"].values, ds["deviation"].values, ceiling=1e-2)
     assert t1 - t0 > 0.8 * T  # the fit used (nearly) the whole linear regime
     assert rate == pytest.approx(lam.real, rel=0.05)
+
+
+@pytest.mark.parametrize("perturb", ["eigenmode", "noise"])
+def test_initial_perturbation_has_the_given_norm_and_is_seeded(perturb):
+    kw = dict(model="reduced", omega=0.37, c1=0.6, h=0.05, gamma=0.04, branch=1, cells=4, T=0.1, samples=2,
+              perturb=perturb, amplitude=3e-4)
+    a = simulate(**kw, seed=5)
+    assert float(a["deviation"][0]) == pytest.approx(3e-4, rel=1e-12)
+    b = simulate(**kw, seed=5)
+    c = simulate(**kw, seed=6)
+    assert np.array_equal(a["psi_real"].values, b["psi_real"].values)
+    same = np.array_equal(a["psi_real"].values[0], c["psi_real"].values[0])
+    assert same == (perturb == "eigenmode")  # the seed only matters for noise
+    if perturb == "eigenmode":  # along the leading eigenmode: the mode the state's linearization grows
+        from workers.states import solve_point
+
+        st = solve_point(0.37, 0.6, 0.05, 0.04, 1, cells=4)
+        psi0 = a["psi_real"].values[0] + 1j * a["psi_imag"].values[0]
+        assert_allclose(psi0, st.psi + 3e-4 * st.mode_psi(), atol=1e-15)
