@@ -35,6 +35,7 @@ MODELS = ("reduced", "kg")
 PERTURBATIONS = ("eigenmode", "noise")
 REDUCED_INTEGRATORS = ("rk4", "adaptive")
 KG_INTEGRATORS = ("saba",)
+DT_LIMITS = {"reduced": 0.2, "kg": 1.0}  # largest accepted steps (in T for RK4, in t for the chain)
 
 
 def _finite(name, value) -> float:
@@ -179,7 +180,13 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
     _choice("integrator", integrator, REDUCED_INTEGRATORS if model == "reduced" else KG_INTEGRATORS)
     if dt is not None:
         dt = _positive("dt", dt)
+        limit = DT_LIMITS[model]
+        if dt > limit:
+            raise InputError(f"`dt` must be at most {limit:g} for the {model} model (got {dt:g}): "
+                             + ("RK4 step in T" if model == "reduced" else "the fast period is 2 pi") + ".")
     if order is not None:
+        if model != "kg":
+            raise InputError("`order` (of the SABA splitting) applies to the kg model only.")
         order = _int("order", order, 1)
     if not c1 < c2:
         raise InputError(f"`c1` must be below `c2` = {c2:g} for a topological edge (got {c1:g}).")

@@ -69,6 +69,8 @@ def test_kg_run_writes_zarr_in_reduced_units(tmp_path, capsys):
         (["--samples", "1"], "samples"),
         (["--seed", "-4"], "seed"),
         (["--integrator", "euler"], "integrator"),
+        (["--dt", "0.5"], "dt"),
+        (["--model", "kg", "--dt", "2"], "dt"),
         (["--model", "kg", "--integrator", "rk4"], "integrator"),
         (["--out", "run.csv"], "out"),
         (["--plot", "run.gif"], "plot"),
