@@ -105,10 +105,11 @@ def test_unperturbed_stationary_state_stays(params, integrator, dt):
     "params, T, integrator, pair",
     [
         (dict(omega=0.37, c1=0.6, h=0.05, gamma=0.04, branch=1), 80.0, "rk4", False),  # real lambda = 0.125
+        (dict(omega=0.37, c1=0.6, h=0.05, gamma=0.04, branch=1, method="general"), 80.0, "rk4", False),
         (dict(omega=0.37, c1=0.6, h=0.0, gamma=0.0, branch=1), 200.0, "rk4", True),  # pair 0.042 +- 1.40 i
         (dict(omega=0.37, c1=0.6, h=-0.05, gamma=0.04, branch=-1), 300.0, "adaptive", True),  # 0.0196 +- 1.41 i
     ],
-    ids=["real", "complex-conservative", "complex-driven"],
+    ids=["real", "real-general-path", "complex-conservative", "complex-driven"],
 )
 def test_eigenmode_perturbation_grows_at_re_lambda(params, T, integrator, pair):
     ds = simulate(model="reduced", **params, cells=10, T=T, amplitude=1e-7, integrator=integrator, dt=0.02,
