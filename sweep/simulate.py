@@ -135,7 +135,7 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
     ----------
     model : "reduced" (eq:ssh-pddnls) or "kg" (eq:nondim, the full pendulum chain)
     omega, c1, h, gamma, branch, cells, c2, boundary, method : the state, as for ``sweep point``
-    eps : the chain's small parameter (model "kg" only; recorded for "reduced")
+    eps : the chain's small parameter (model "kg" only)
     T : final slow time, in the reduced model's units (the chain runs to t = 2 T / eps^2)
     perturb, amplitude, seed : psi(0) = psi_s + amplitude * e, ||e||_2 = 1, with e the leading eigenmode
         (``EdgeState.mode_psi``) or complex Gaussian noise from ``numpy.random.default_rng(seed)``
@@ -238,6 +238,7 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
             times = 0.5 * eps * eps * t
             times[-1] = T
             psi = kg.demodulate(u, v, t, params)
+            reference = bool(reference) and amplitude > 0  # unperturbed: the run is its own reference
             if reference:
                 if bar is not None:
                     bar.set_description("simulate kg (unperturbed reference)")
@@ -250,7 +251,7 @@ def simulate(*, model: str = "reduced", omega: float, c1: float, h: float = 0.0,
             attrs.update(eps=eps, t_end=t_end, drive_frequency=params.drive_frequency, detuning=params.delta,
                          carrier_frequency=params.carrier, dt=info["dt"], steps=int(info["steps"]),
                          splitting_order=int(info["order"]), kg_integrator=info["method"],
-                         kg_growth_rate_predicted=0.5 * eps * eps * lam.real, reference_run=int(bool(reference)),
+                         kg_growth_rate_predicted=0.5 * eps * eps * lam.real, reference_run=int(reference),
                          initial_condition="u = 2 sqrt(2) eps Re psi, u' = -2 sqrt(2) eps Im psi",
                          envelope="psi = (u - i u'/(Omega/2)) exp(-i Omega t/2) / (2 sqrt(2) eps)")
             extra.update(t=t, u=u, v=v)
