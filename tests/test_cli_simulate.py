@@ -117,3 +117,16 @@ def test_plot_spacetime_returns_the_artist_on_the_given_axes(tmp_path):
     np.testing.assert_allclose(mesh.get_array().reshape(5, 7), ds["amplitude"].values)
     save_spacetime(ds, tmp_path / "s.pdf")
     assert (tmp_path / "s.pdf").read_bytes()[:4] == b"%PDF"
+
+
+@pytest.mark.parametrize("model", ["reduced", "kg"])
+def test_open_boundary_and_branch_minus_one(model):
+    from sweep.simulate import simulate
+
+    ds = simulate(model=model, omega=0.2, c1=0.4, h=-0.05, gamma=0.04, branch=-1, cells=4, boundary="open",
+                  eps=0.05, T=2.0, samples=3, amplitude=1e-4)
+    assert ds.sizes["site"] == 8 and ds.attrs["boundary"] == "open"
+    # a stable state (max Re lambda < 0): the perturbation does not grow
+    assert ds.attrs["leading_eigenvalue_real"] < 0
+    key = "perturbation" if model == "kg" else "deviation"
+    assert float(ds[key][-1]) < 1.5e-4
