@@ -136,10 +136,7 @@ class Campaign:
         est = check_size(self.spec)
         self.say(f"plan: {est}")
         created_dir = not self.path.exists()
-        try:
-            self.lock.acquire()
-        except Exception:
-            raise
+        self.lock.acquire()
         try:
             if self.lock.notice:
                 self.say(self.lock.notice)
@@ -193,7 +190,8 @@ class Campaign:
     # ---- bookkeeping shared by both drivers
     def _submit_args(self, unit: Unit) -> tuple:
         params = dict(self._params_common, c1=self.spec.axes["c1"][unit.c1_start:unit.c1_stop])
-        return (run_unit, os.fspath(self.path), unit, params, self.lock.run_id)
+        # an absolute path: workers elsewhere do not share the driver's working directory
+        return (run_unit, os.path.abspath(self.path), unit, params, self.lock.run_id)
 
     def _window(self, threads: int) -> int:
         return self.spec.run.window or 2 * max(threads, 1) + 2

@@ -231,11 +231,23 @@ def create_or_open(spec: CampaignSpec, path: Path, plan: Plan | None = None) -> 
     if _template_complete(path):
         check_spec(path, spec)
         return False
-    if (path / "zarr.json").exists():  # an interrupted template: nothing was computed into it yet
+    ours = {LOCK_NAME, PROGRESS_NAME}
+    if (path / "zarr.json").exists():
+        try:
+            attrs = read_attrs(path)
+        except StoreError:
+            attrs = {}
+        if "sweep_spec_hash" not in attrs:
+            raise StoreError(f"{os.fspath(path)!r} is a zarr store but not a sweep atlas (or its template was cut "
+                             f"short before any attribute was written); choose another `run.store` or delete it")
+        check_spec(path, spec)
+        # an interrupted template of this spec: nothing was computed into it yet (units start after it)
         for entry in path.iterdir():
-            if entry.name in (LOCK_NAME, PROGRESS_NAME):
+            if entry.name in ours:
                 continue
             shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    elif any(entry.name not in ours for entry in path.iterdir()):
+        raise StoreError(f"{os.fspath(path)!r} exists and is not a sweep atlas; choose another `run.store`")
     create_template(spec, path, plan)
     return True
 

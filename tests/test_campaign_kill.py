@@ -34,8 +34,8 @@ pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
 
 def long_spec(store) -> dict:
-    """32 units of about 0.15 s each: a few seconds on 2 workers, long enough to kill something mid-way."""
-    spec = spec_dict(store, omega={"start": -0.1, "stop": 0.6, "num": 160}, c1={"start": 0.1, "stop": 0.85, "num": 16},
+    """32 units of about 0.1 s each: a few seconds on 2 workers, long enough to kill something mid-way."""
+    spec = spec_dict(store, omega={"start": -0.1, "stop": 0.6, "num": 120}, c1={"start": 0.1, "stop": 0.85, "num": 16},
                      h=[0.05, 0.07])
     return spec
 

@@ -10,7 +10,7 @@ from sweep.plan import make_plan
 from sweep.spec import parse_spec
 from tests.conftest import assert_atlas_equal, reference_atlas, run_sweep, write_spec
 
-pytestmark = pytest.mark.cluster
+pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
 
 def test_torn_and_deleted_status_chunks_are_recomputed(small_spec, tmp_path):

@@ -179,3 +179,31 @@ def test_xarray_opens_the_atlas_without_this_package(template):
     n_ok = int((_compute(spec, unit)["status"] == st.OK).sum())
     assert out.stdout.split()[0] == str(n_ok)
     assert "float64 int8" in out.stdout and "['branch', 'gamma', 'h', 'c1', 'omega']" in out.stdout
+
+
+def test_a_directory_that_is_not_an_atlas_is_never_written(tmp_path, small_spec):
+    import zarr
+
+    spec = parse_spec(small_spec)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "thesis.tex").write_text("keep me")
+    with st_store.StoreLock(other), pytest.raises(StoreError, match="not a sweep atlas"):
+        st_store.create_or_open(spec.with_store(os.fspath(other)), other)
+    assert (other / "thesis.tex").read_text() == "keep me"
+    foreign = tmp_path / "foreign.zarr"
+    zarr.open_group(os.fspath(foreign), mode="w").create_array("x", shape=(3,), dtype="f8")
+    with st_store.StoreLock(foreign), pytest.raises(StoreError, match="not a sweep atlas"):
+        st_store.create_or_open(spec.with_store(os.fspath(foreign)), foreign)
+    assert (foreign / "x" / "zarr.json").exists()
+
+
+def test_an_interrupted_template_is_rebuilt(template):
+    spec, plan, path, lock = template
+    import zarr
+
+    group = zarr.open_group(os.fspath(path), mode="r+")
+    del group.attrs["sweep_template"]  # as if the driver died before finishing the template
+    (path / "power" / "zarr.json").unlink()
+    assert st_store.create_or_open(spec, path) is True
+    assert xr.open_zarr(path)["power"].shape == plan.shape
