@@ -86,6 +86,7 @@ def register(subparsers) -> None:
     p.add_argument("--cancel-timeout", type=_positive_float("--cancel-timeout"), default=d.cancel_timeout,
                    help=f"seconds the units in flight of a cancelled campaign may take (default {d.cancel_timeout:g})")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
     p.set_defaults(func=_serve)
     sub = p.add_subparsers(dest="serve_command", metavar="token")
     t = sub.add_parser("token", help="manage bearer tokens: add | revoke | list")
@@ -218,7 +219,7 @@ def _serve(args) -> int:
         logging.getLogger("sweep.service").warning("no token exists: the service is open to local users "
                                                    "(add one with `sweep serve token add USER`)")
     uvicorn.run(create_app(config), host=args.host, port=args.port, workers=1, log_level=args.log_level,
-                timeout_graceful_shutdown=5, log_config=None, lifespan="on")
+                timeout_graceful_shutdown=5, log_config=None, lifespan="on", access_log=args.access_log)
     return 0
 
 

@@ -40,7 +40,7 @@ def svc(tmp_path_factory):
     tokens = {u: add_token(state, u, admin=(u == "root")) for u in ("alice", "bob", "carol", "root")}
     service = Service(state, "--workers", "2", "--max-running", "2", "--user-max-running", "1",
                       "--max-body-bytes", "20000", "--max-points", "5000", "--max-cells", "50",
-                      "--cancel-timeout", str(CANCEL_TIMEOUT))
+                      "--cancel-timeout", str(CANCEL_TIMEOUT), "--access-log")
     service.tokens = tokens
     try:
         service.start()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -156,6 +157,34 @@ def campaign_model(row: dict[str, Any]) -> m.Campaign:
                       progress=progress, seq=row["last_seq"], links=links)
 
 
+class _PollFastPath:
+    """ASGI fast path for the polling hot spot, ``GET /v1/campaigns/{id}`` with no query (no long poll).
+
+    It answers only the plain success case, from the same pieces as the route (the token check, the
+    owner check, the cached serialization); anything else (no or bad token, not found, not yours, a
+    query string) goes on to the FastAPI route, which answers it the same way it always does. It saves
+    the framework's routing and dependency resolution, most of a request's cost at 100 concurrent polls.
+    """
+
+    def __init__(self, app, lookup):
+        self.app, self.lookup = app, lookup
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "GET" and not scope.get("query_string"):
+            path = scope["path"]
+            prefix = f"{API_PREFIX}/campaigns/"
+            if path.startswith(prefix) and "/" not in path[len(prefix):] and len(path) > len(prefix):
+                auth = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
+                body = self.lookup(path[len(prefix):], auth)
+                if body is not None:
+                    await send({"type": "http.response.start", "status": 200,
+                                "headers": [(b"content-type", b"application/json"),
+                                            (b"content-length", str(len(body)).encode())]})
+                    await send({"type": "http.response.body", "body": body})
+                    return
+        await self.app(scope, receive, send)
+
+
 # ---------------------------------------------------------------- authentication
 def current_user(request: Request, _credentials: Annotated[Any, Security(_bearer)] = None) -> User:
     """The user of the request's bearer token (401 problem details otherwise)."""
@@ -185,6 +214,7 @@ def _responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 def create_app(config: ServiceConfig) -> FastAPI:
     db_holder: dict[str, Any] = {}
+    json_cache: dict[str, tuple[tuple, bytes]] = {}
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -376,7 +406,19 @@ def create_app(config: ServiceConfig) -> FastAPI:
                 break
             await dispatcher().wait_change(remaining)
             row = visible(cid, user)
-        return campaign_model(row)
+        return Response(_campaign_json(row), media_type="application/json")
+
+    def _campaign_json(row: dict[str, Any]) -> bytes:
+        """The serialized campaign, cached until the row changes (polling clients cost one row read)."""
+        key = (row["updated"], row["last_seq"])
+        hit = json_cache.get(row["id"])
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        body = campaign_model(row).model_dump_json().encode()
+        if len(json_cache) > 10_000:
+            json_cache.clear()
+        json_cache[row["id"]] = (key, body)
+        return body
 
     # ---- requests: cancel, resubmit, delete
     @router.post("/campaigns/{cid}/cancel", status_code=202, response_model=m.Campaign, responses=_responses(404))
@@ -536,19 +578,37 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     @router.get("/version", response_model=m.Version, summary="versions (no token needed)")
     async def version() -> m.Version:
-        import importlib.metadata as md
+        return _version()
 
-        from workers import __version__
-
-        pkgs = {}
-        for name in ("numpy", "scipy", "dask", "distributed", "zarr", "xarray", "fastapi", "uvicorn", "pydantic"):
-            with contextlib.suppress(md.PackageNotFoundError):
-                pkgs[name] = md.version(name)
-        return m.Version(sweep=__version__, api="v1", python=platform.python_version(), packages=pkgs)
+    def poll_lookup(cid: str, authorization: str | None) -> bytes | None:
+        if "db" not in db_holder:
+            return None
+        try:
+            user = authenticate(db(), authorization)
+        except AuthError:
+            return None
+        row = db().campaign(cid)
+        if row is None or (row["owner"] != user.name and not user.admin):
+            return None
+        return _campaign_json(row)
 
     app.include_router(router)
+    app.add_middleware(_PollFastPath, lookup=poll_lookup)
     app.openapi = lambda: _openapi(app)
     return app
+
+
+@functools.cache
+def _version() -> m.Version:
+    import importlib.metadata as md
+
+    from workers import __version__
+
+    pkgs = {}
+    for name in ("numpy", "scipy", "dask", "distributed", "zarr", "xarray", "fastapi", "uvicorn", "pydantic"):
+        with contextlib.suppress(md.PackageNotFoundError):
+            pkgs[name] = md.version(name)
+    return m.Version(sweep=__version__, api="v1", python=platform.python_version(), packages=pkgs)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

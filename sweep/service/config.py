@@ -32,6 +32,7 @@ class ServiceConfig:
     cancel_timeout: float = 60.0  # seconds the units in flight of a cancelled campaign may take
     retry_after: int = 30  # seconds, in the Retry-After of a 429
     heartbeat: float = 2.0  # seconds between scheduler heartbeats
+    worker_nice: int = 10  # niceness of the embedded cluster's workers (they share the cores with the API)
 
     @property
     def db_path(self) -> Path:

@@ -78,6 +78,7 @@ class Database:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
+        self._tokens: tuple[tuple[int, int], list[dict[str, Any]]] | None = None
         self.conn = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
         self.conn.row_factory = sqlite3.Row
         self.conn.execute("PRAGMA busy_timeout = 30000")
@@ -128,7 +129,13 @@ class Database:
             return cur.rowcount
 
     def active_tokens(self) -> list[dict[str, Any]]:
-        return self.query("SELECT id, user, hash, admin FROM tokens WHERE revoked IS NULL")
+        """The active tokens, re-read only when the database changed (``PRAGMA data_version`` sees commits of
+        other processes, such as ``sweep serve token revoke``; ``total_changes`` sees this connection's)."""
+        with self._lock:
+            version = (self.conn.execute("PRAGMA data_version").fetchone()[0], self.conn.total_changes)
+            if self._tokens is None or self._tokens[0] != version:
+                self._tokens = (version, self.query("SELECT id, user, hash, admin FROM tokens WHERE revoked IS NULL"))
+            return self._tokens[1]
 
     def all_tokens(self) -> list[dict[str, Any]]:
         return self.query("SELECT id, user, admin, created, revoked FROM tokens ORDER BY created")

@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import time
 from collections import Counter
 from collections.abc import Iterable
@@ -159,11 +160,15 @@ class Dispatcher:
             from sweep.runner import make_local_cluster
 
             self.cluster = await asyncio.to_thread(make_local_cluster, self.config.workers,
-                                                   dashboard_address="127.0.0.1:0")
+                                                   dashboard_address=None)
         address = self.config.scheduler or self.cluster.scheduler_address
         self.health["address"] = address
         self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False),
                                              15)
+        if self.cluster is not None and self.config.worker_nice:
+            # the embedded workers share this machine's cores with the API: let the API go first
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.client.run(os.nice, self.config.worker_nice), 10)
         await self._heartbeat()
 
     async def _heartbeat(self) -> None:

@@ -1,0 +1,151 @@
+"""The service under read load: p99 latency of 100 concurrent `GET /v1/campaigns/{id}` while a campaign runs,
+and that campaign's throughput against the same campaign with no requests.
+
+    python tests/benchmarks/bench_service.py [--repeat 2] [--c1 48] [--burst 100] [--interval 1.0]
+
+One `sweep serve` (embedded LocalCluster, 2 worker processes) on 127.0.0.1 in a temporary state
+directory. Each repetition runs the campaign twice from an empty atlas (DELETE ?purge_atlas=true in
+between): once quiet, once while a load process sends bursts of ``--burst`` concurrent GETs every
+``--interval`` seconds (one kept-alive connection per request, a raw asyncio client). Throughput = points / (last unit
+event - first progress event) of the run, from the service's own event log. Targets (the issue): p99
+under 50 ms, loaded throughput within 5 % of quiet. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+sys.path.insert(0, os.fspath(Path(__file__).resolve().parents[2]))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tests.test_service_support import Service, add_token, events, tiny_spec, wait_state  # noqa: E402
+
+
+def bench_spec(n_c1: int) -> dict:
+    spec = tiny_spec(cells=12, c1={"start": 0.1, "stop": 0.9, "num": n_c1}, omega={"start": -0.1, "stop": 0.6,
+                                                                                     "num": 40})
+    spec["run"]["c1_per_unit"] = 2
+    return spec
+
+
+def _load(port: int, token: str, cid: str, burst: int, interval: float, stop, out) -> None:
+    """Bursts of ``burst`` concurrent GETs, one per kept-alive connection (a raw asyncio HTTP/1.1 client:
+    httpx's pool, at 100 concurrent requests, costs more than the server and would measure itself)."""
+
+    async def main():
+        request = (f"GET /v1/campaigns/{cid} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                   f"Authorization: Bearer {token}\r\n\r\n").encode()
+        conns = [await asyncio.open_connection("127.0.0.1", port) for _ in range(burst)]
+
+        async def one(reader, writer) -> float:
+            t = time.perf_counter()
+            writer.write(request)
+            await writer.drain()
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head.split(b" ", 2)[1])
+            length = next(int(line.split(b":")[1]) for line in head.split(b"\r\n")
+                          if line.lower().startswith(b"content-length"))
+            await reader.readexactly(length)
+            if status != 200:
+                raise RuntimeError(f"GET returned {status}")
+            return time.perf_counter() - t
+
+        latencies = []
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            latencies += await asyncio.gather(*(one(r, w) for r, w in conns))
+            await asyncio.sleep(max(interval - (time.perf_counter() - t0), 0))
+        for _, w in conns:
+            w.close()
+        out.put(latencies)
+
+    asyncio.run(main())
+
+
+def _throughput(client: httpx.Client, cid: str) -> tuple[float, int]:
+    evs = events(client, cid)
+    t = lambda e: datetime.fromisoformat(e["time"]).timestamp()  # noqa: E731
+    start = max(t(e) for e in evs if e["type"] == "progress")
+    units = [e for e in evs if e["type"] == "unit"]
+    points = sum(e["data"]["points"] for e in units)
+    return points / (max(t(e) for e in units) - start), points
+
+
+def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: bool, burst: int,
+             interval: float) -> dict:
+    r = client.post("/campaigns", json=spec)
+    r.raise_for_status()
+    cid = r.json()["id"]
+    latencies: list[float] = []
+    proc = None
+    if load:
+        ctx = mp.get_context("spawn")
+        stop, out = ctx.Event(), ctx.Queue()
+        proc = ctx.Process(target=_load, args=(svc.port, token, cid, burst, interval, stop, out))
+        proc.start()
+    try:
+        wait_state(client, cid, "succeeded", timeout=600)
+    finally:
+        if proc is not None:
+            stop.set()
+            latencies = out.get(timeout=60)
+            proc.join(timeout=30)
+    rate, points = _throughput(client, cid)
+    client.delete(f"/campaigns/{cid}", params={"purge_atlas": "true"}).raise_for_status()
+    res = {"load": load, "points": points, "points_per_second": rate}
+    if latencies:
+        lat = np.asarray(latencies) * 1000
+        res.update(requests=len(lat), p50_ms=float(np.percentile(lat, 50)), p99_ms=float(np.percentile(lat, 99)),
+                   max_ms=float(lat.max()))
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--c1", type=int, default=48, help="c1 values (the campaign's size: 2 x c1 x 40 points)")
+    ap.add_argument("--burst", type=int, default=100)
+    ap.add_argument("--interval", type=float, default=1.0)
+    args = ap.parse_args()
+    spec = bench_spec(args.c1)
+    with tempfile.TemporaryDirectory() as tmp:
+        state = Path(tmp) / "state"
+        token = add_token(state, "bench")
+        svc = Service(state, "--workers", "2")
+        svc.start()
+        try:
+            with svc.client(token) as client:
+                warm = run_once(svc, client, token, bench_spec(4), False, args.burst, args.interval)  # imports, JIT
+                runs = []
+                for _ in range(args.repeat):
+                    runs.append(run_once(svc, client, token, spec, False, args.burst, args.interval))
+                    runs.append(run_once(svc, client, token, spec, True, args.burst, args.interval))
+        finally:
+            svc.stop()
+    quiet = [r["points_per_second"] for r in runs if not r["load"]]
+    loaded = [r for r in runs if r["load"]]
+    print(json.dumps({
+        "warmup_points_per_second": warm["points_per_second"],
+        "runs": runs,
+        "quiet_points_per_second": float(np.mean(quiet)),
+        "loaded_points_per_second": float(np.mean([r["points_per_second"] for r in loaded])),
+        "throughput_ratio": float(np.mean([r["points_per_second"] for r in loaded]) / np.mean(quiet)),
+        "p99_ms": float(max(r["p99_ms"] for r in loaded)),
+        "p50_ms": float(np.mean([r["p50_ms"] for r in loaded])),
+        "requests": int(sum(r["requests"] for r in loaded)),
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
