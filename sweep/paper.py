@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from sweep import plots
-from sweep.errors import InputError
+from sweep.errors import InputError, StoreError
 
 __all__ = ["SPEC_NAMES", "CASES", "QUICK", "builtin_spec", "quick_variant", "to_toml", "paper", "FigureRecord"]
 
@@ -134,8 +134,10 @@ def _client(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster
 
 
-def run_atlases(outdir: Path, *, quick: bool, client, progress: bool) -> dict[str, Path]:
-    """Run every built-in spec (or its quick variant) through ``sweep.run``; returns name -> store path."""
+def run_atlases(outdir: Path, *, quick: bool, client, progress: bool, timings: dict | None = None) -> dict[str, Path]:
+    """Run every built-in spec (or its quick variant) through ``sweep.run``; returns name -> store path.
+
+    ``timings`` (if given) receives the wall seconds of each campaign."""
     import sweep
 
     (outdir / "specs").mkdir(parents=True, exist_ok=True)
@@ -154,7 +156,16 @@ def run_atlases(outdir: Path, *, quick: bool, client, progress: bool) -> dict[st
         spec_file = outdir / "specs" / f"{tag}.toml"
         spec_file.write_text(to_toml(spec, header))
         _say(f"[sweep paper] atlas {tag}", progress)
-        stores[name] = Path(sweep.run(spec_file, client=client, progress=progress))
+        t0 = time.perf_counter()
+        try:
+            stores[name] = Path(sweep.run(spec_file, client=client, progress=progress))
+        except StoreError as exc:
+            if "another spec" not in str(exc):
+                raise
+            raise StoreError(f"{_rel(store, outdir)} in {os.fspath(outdir)!r} was made from another version of the "
+                             f"built-in spec {name}: delete it (or use another OUTDIR) to recompute it") from None
+        if timings is not None:
+            timings[f"atlas {tag}"] = time.perf_counter() - t0
     return stores
 
 
@@ -216,7 +227,7 @@ def fig3(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         _save(fig, outdir, "fig3_power"),
                         {"c1": PAPER_C1, "c2": 1.0, "cells": int(cons.attrs.get("lattice_cells", 0)),
                          "stability tolerance": tol, "omega": _axis_text(cons.omega.values),
-                         "panels": [plots.panel_label(c["branch"], c["gamma"], c["h"]) for c in CASES]},
+                         "panels": "; ".join(plots.panel_label(c["branch"], c["gamma"], c["h"]) for c in CASES)},
                         [_rel(stores["paper_fig3_conservative"], outdir), _rel(stores["paper_fig3_driven"], outdir)],
                         {"panels": drawn})
 
@@ -260,7 +271,7 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
                         + "; ".join(checks) + ".",
                         _save(fig, outdir, "fig4_states"),
                         {"omega": PAPER_OMEGA, "c1": PAPER_C1, **lat},
-                        ["workers.states.solve_point (as `sweep point`)", "sweep.plot_state.plot_state"],
+                        ["workers.states.solve_point (as sweep point)", "sweep.plot_state.plot_state"],
                         {"states": states, "axes": axes})
 
 
@@ -319,7 +330,7 @@ def fig6(outdir: Path, sims: dict, sim: dict, cells: int) -> FigureRecord:
                         _save(fig, outdir, "fig6_dynamics"),
                         {"omega": PAPER_OMEGA, "c1": PAPER_C1, "eps": EPS, "T": sim["T"], "cells": cells,
                          "perturbation": "eigenmode, amplitude 1e-3"},
-                        ["sweep.simulate.simulate (as `sweep simulate`)", "sweep.plot_dynamics.plot_spacetime",
+                        ["sweep.simulate.simulate (as sweep simulate)", "sweep.plot_dynamics.plot_spacetime",
                          "simulations/*.zarr"],
                         {"meshes": meshes, "datasets": sims})
 
@@ -381,7 +392,9 @@ def _axis_text(values) -> str:
 def write_index(outdir: Path, records: list[FigureRecord], meta: dict) -> tuple[Path, Path]:
     md = ["# The paper's figures, regenerated", "",
           f"Made by `{meta['command']}` in {meta['seconds']:.0f} s ({meta['when']}, sweep {meta['version']}).",
-          "", plots.SIGN_NOTE, ""]
+          "", plots.SIGN_NOTE, "",
+          "Wall time by step: " + ", ".join(f"{k} {v:.1f} s" for k, v in meta.get("timings", {}).items())
+          + f" (on {meta.get('cpu_count')} cores).", ""]
     html = ["<!doctype html><html><head><meta charset='utf-8'><title>sweep paper</title>",
             "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}img{max-width:100%}"
             "td,th{padding:2px 8px;text-align:left}</style></head><body>",
@@ -419,21 +432,33 @@ def paper(outdir, *, quick: bool = False, workers: int | None = None, scheduler:
     outdir.mkdir(parents=True, exist_ok=True)
     sim = SIM["quick" if quick else "full"]
     cells = QUICK["cells"] if quick else int(builtin_spec("paper_fig3_conservative")["lattice"]["cells"])
+    timings: dict[str, float] = {}
     client, cluster = _client(workers, scheduler)
+    timings["cluster start"] = time.perf_counter() - t0
     try:
-        stores = run_atlases(outdir, quick=quick, client=client, progress=progress)
+        stores = run_atlases(outdir, quick=quick, client=client, progress=progress, timings=timings)
         _say("[sweep paper] simulations (reduced and Klein–Gordon, three cases)", progress)
+        t1 = time.perf_counter()
         sims = _simulate_all(client, cells=cells, sim=sim)
+        timings["simulations"] = time.perf_counter() - t1
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
     _say("[sweep paper] figures", progress)
-    records = [fig2(outdir, cells=cells), fig3(outdir, stores, tol), fig4(outdir, stores), fig5(outdir, stores, tol),
-               fig6(outdir, sims, sim, cells), extra_branches(outdir, stores, tol), extra_chart(outdir, stores, tol)]
+    records = []
+    for key, make in (("fig2", lambda: fig2(outdir, cells=cells)), ("fig3", lambda: fig3(outdir, stores, tol)),
+                      ("fig4", lambda: fig4(outdir, stores)), ("fig5", lambda: fig5(outdir, stores, tol)),
+                      ("fig6", lambda: fig6(outdir, sims, sim, cells)),
+                      ("extra_branches", lambda: extra_branches(outdir, stores, tol)),
+                      ("extra_chart", lambda: extra_chart(outdir, stores, tol))):
+        t1 = time.perf_counter()
+        records.append(make())
+        timings[f"figure {key}"] = time.perf_counter() - t1
     seconds = time.perf_counter() - t0
     meta = {"command": "sweep paper OUTDIR" + (" --quick" if quick else ""), "seconds": seconds,
-            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "version": __version__}
+            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "version": __version__,
+            "timings": timings, "cpu_count": os.cpu_count()}
     index_md, _ = write_index(outdir, records, meta)
     _say(f"[sweep paper] {len(records)} figures in {seconds:.0f} s; index: {os.fspath(index_md)}", progress)
     return records

@@ -167,9 +167,16 @@ def _lattice_attrs(ds: xr.Dataset) -> dict:
 
 
 def _hatch(ax, x: np.ndarray, y: np.ndarray, mask: np.ndarray, hatch: str):
-    """Hatch the grid cells where ``mask`` is True (no fill; cells tile, so the hatching is seamless)."""
+    """Hatch the region where ``mask`` is True, without fill.
+
+    A filled contour of the 0/1 mask at 0.5: a few merged polygons whose edges run half-way between grid
+    points (the cell edges of the heatmap), cheap to render; per-cell hatching of thousands of cells took
+    tens of seconds per PNG. Grids thinner than 2 x 2 fall back to hatching cells.
+    """
     if not mask.any():
         return None
+    if min(mask.shape) >= 2:
+        return ax.contourf(x, y, mask.astype(float), levels=[0.5, 1.5], colors="none", hatches=[hatch])
     coll = ax.pcolor(_edges(x), _edges(y), np.ma.masked_array(np.ones(mask.shape), mask=~mask), shading="flat")
     coll.set_facecolor("none")
     coll.set_edgecolor("0.15")
@@ -533,12 +540,12 @@ def plot_stability_chart(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=
     handles = [Patch(facecolor=CHART_CMAP(k), label=lab) for k, lab in CHART_CLASSES.items()]
     handles += [Patch(facecolor="none", edgecolor="k", hatch="....", label=f"bulk mode (mode loc. < {threshold:g})"),
                 Patch(facecolor="none", edgecolor="k", hatch="////", label=f"delocalized (loc. < {threshold:g})")]
-    ax.legend(handles=handles, fontsize=6, loc="upper right", framealpha=0.9)
+    ax.legend(handles=handles, fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, frameon=False)
     return ChartDrawn(ax, sl, nu, classes, mesh, hatched)
 
 
 def chart_figure(ds: xr.Dataset, *, tol: float = STABILITY_TOL, **sel) -> tuple[Figure, ChartDrawn]:
-    fig = Figure(figsize=(6.2, 4.8), layout="constrained")
+    fig = Figure(figsize=(6.6, 5.6), layout="constrained")
     d = plot_stability_chart(ds, ax=fig.subplots(), tol=tol, **sel)
     _footer(fig, None, None, f"stable: max Re λ ≤ {tol:g}; oscillatory: |Im λ| > {IMAG_TOL:g}; "
             "dashed: band edge ν = |c2 − c1| (the paper's approximation holds for 0 < ν < |c2 − c1|)")

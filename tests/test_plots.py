@@ -36,7 +36,7 @@ def atlases(tmp_path_factory):
     from distributed import Client
 
     tmp = tmp_path_factory.mktemp("atlases")
-    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None) as client:
+    with Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=":0") as client:
         driven = sweep.run(_spec(tmp / "driven.zarr", h=[-0.05, 0.05], gamma=[0.04], branch=[1, -1]),
                            client=client, progress=False)
         cons = sweep.run(_spec(tmp / "cons.zarr", h=[0.0], gamma=[0.0], branch=[1]), client=client, progress=False)
@@ -102,7 +102,7 @@ def test_heatmap_draws_the_atlas_slice(atlases, branch, h):
     assert_allclose(x, branch * chi, atol=1e-15)
     x, y = d.boundary["band"].get_data()
     assert_allclose(x, branch * chi + (1.0 - y), atol=1e-14)
-    assert "s = %+d" % branch in d.ax.get_title()
+    assert f"s = {branch:+d}" in d.ax.get_title()
 
 
 def test_sign_of_h_is_not_physics_on_the_figures(atlases):
