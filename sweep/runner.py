@@ -46,11 +46,14 @@ def run_unit(store: str, unit: Unit, params: dict[str, Any], run_id: str | None)
     """The dask task: compute one unit and commit it into its region. Returns a small summary."""
     from workers.unit import compute_unit
 
+    cpu0 = time.thread_time()
     out = compute_unit(params["omega"], params["c1"], unit.h, unit.gamma, unit.branch, **params["solver"])
+    cpu = time.thread_time() - cpu0
     t0 = time.perf_counter()
     st_store.write_unit(store, unit, out, run_id)
     values, counts = np.unique(out["status"], return_counts=True)
     return {"compute_seconds": float(out["compute_seconds"]), "write_seconds": time.perf_counter() - t0,
+            "cpu_seconds": cpu,
             "statuses": {int(v): int(c) for v, c in zip(values, counts)}}
 
 
@@ -63,6 +66,7 @@ class UnitResult:
     write_seconds: float = 0.0
     statuses: dict[int, int] = field(default_factory=dict)
     error: str | None = None
+    cpu_seconds: float = 0.0  # CPU time of the compute (less than compute_seconds when the machine is shared)
 
 
 @dataclass
@@ -76,6 +80,7 @@ class CampaignResult:
     points_computed: int = 0
     compute_seconds: float = 0.0  # sum of the units' own compute times
     write_seconds: float = 0.0  # sum of the units' store write times
+    cpu_seconds: float = 0.0  # sum of the units' compute CPU times
     wall_seconds: float = 0.0  # first submission to last completion
     threads: int = 0
     interrupted: bool = False
@@ -209,7 +214,8 @@ class Campaign:
                 on_unit: Callable | None) -> UnitResult:
         points = self.plan.points(unit)
         if status == "finished":
-            res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"])
+            res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"],
+                             cpu_seconds=value.get("cpu_seconds", 0.0))
             self.result.units_computed += 1
         else:
             name = type(error).__name__ if error is not None else status
@@ -226,6 +232,7 @@ class Campaign:
         self.result.points_computed += points
         self.result.compute_seconds += res.compute_seconds
         self.result.write_seconds += res.write_seconds
+        self.result.cpu_seconds += res.cpu_seconds
         self.result.units.append(res)
         if self._bar is not None:
             self._bar.update(points)

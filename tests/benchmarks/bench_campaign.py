@@ -63,9 +63,14 @@ def main() -> int:
         results[n] = r
         print(f"{n} worker(s): {r.points_computed} points in {r.units_computed} units, wall {r.wall_seconds:.1f} s, "
               f"{r.points_per_second:.1f} points/s; compute {r.compute_seconds:.1f} s, writes {r.write_seconds:.2f} s; "
-              f"overhead {r.overhead:.1%} (writes alone {r.write_seconds / r.compute_seconds:.1%})")
+              f"overhead {r.overhead:.1%} (writes alone {r.write_seconds / r.compute_seconds:.1%}); "
+              f"compute CPU {r.cpu_seconds:.1f} s = {r.cpu_seconds / r.compute_seconds:.0%} of compute wall "
+              f"(below 100 %: the cores are shared with other processes)")
     scaling = results[2].points_per_second / results[1].points_per_second
     print(f"scaling 2 vs 1 worker: {scaling:.2f}x (target >= 1.7x)")
+    share = {n: r.cpu_seconds / r.compute_seconds for n, r in results.items()}
+    cpu_scaling = scaling * share[1] / share[2]
+    print(f"scaling corrected for the CPU share the workers got: {cpu_scaling:.2f}x")
     print(f"overhead with 2 workers: {results[2].overhead:.1%} of compute (target <= 5 %)")
     print(f"load average during the runs: {os.getloadavg()}")
     return 0
