@@ -12,10 +12,16 @@ pytestmark = pytest.mark.cluster
 
 
 def test_run_on_an_external_scheduler(dask_processes, small_spec, tmp_path):
+    # a relative store is relative to the driver's working directory, which the workers do not share
+    small_spec["run"]["store"] = "atlas.zarr"
+    driver_dir = tmp_path / "driver"
+    driver_dir.mkdir()
     path = write_spec(tmp_path / "spec.json", small_spec)
-    proc = run_sweep("run", str(path), "--scheduler", dask_processes, "--no-progress")
+    proc = run_sweep("run", str(path), "--scheduler", dask_processes, "--no-progress", cwd=driver_dir)
     assert proc.returncode == 0, proc.stderr
     assert "done: 6 units computed, 0 failed, 80 points" in proc.stderr
+    small_spec["run"]["store"] = str(driver_dir / "atlas.zarr")
+    assert not (tmp_path / "atlas.zarr").exists()  # the workers' working directory
     ds = sweep.open_atlas(small_spec["run"]["store"]).load()
     assert (ds.status.values != st.NOT_COMPUTED).all()
     assert_atlas_equal(ds, reference_atlas(small_spec))

@@ -42,6 +42,14 @@ def _chunk_files(path: Path, name: str) -> list[Path]:
     return sorted(p for p in (path / name).rglob("*") if p.is_file() and p.name != "zarr.json")
 
 
+def test_template_is_lazy_with_one_dask_chunk_per_variable(small_spec):
+    spec = parse_spec(small_spec)
+    ds = st_store.template_dataset(spec)
+    for name in VARIABLES:
+        assert ds[name].data.npartitions == 1, name  # no per-chunk graph
+        assert ds[name].encoding["chunks"] == make_plan(spec).chunks
+
+
 def test_template_schema_attributes_and_no_data_chunks(template):
     spec, plan, path, _ = template
     ds = xr.open_zarr(path)
