@@ -10,6 +10,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st_h
 
 from sweep import cli
 from sweep.errors import SpecError
@@ -160,3 +162,29 @@ def test_bad_spec_does_not_touch_an_existing_store(tmp_path, small_spec):
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "`grid.c1`" in proc.stderr
     assert {p: p.read_bytes() for p in store.rglob("*") if p.is_file()} == snapshot
+
+
+_finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@st_h.composite
+def _axis(draw, low=-1.0, high=1.0):
+    if draw(st_h.booleans()):
+        values = draw(st_h.lists(st_h.floats(low, high, **_finite), min_size=1, max_size=6, unique=True))
+        return sorted(values)
+    start = draw(st_h.floats(low, high / 2, **_finite))
+    num = draw(st_h.integers(1, 50))
+    stop = start if num == 1 else draw(st_h.floats(start + 1e-3, high, **_finite))
+    return {"start": start, "stop": stop, "num": num}
+
+
+@settings(max_examples=60, deadline=None)
+@given(omega=_axis(), c1=_axis(0.01, 2.0), h=_axis(), gamma=_axis(0.0, 0.5),
+       branch=st_h.sampled_from([1, -1, "both", [-1, 1]]), cells=st_h.integers(2, 200))
+def test_valid_specs_round_trip_through_json_with_a_stable_hash(omega, c1, h, gamma, branch, cells):
+    d = {"lattice": {"cells": cells}, "grid": {"omega": omega, "c1": c1, "h": h, "gamma": gamma, "branch": branch},
+         "run": {"c1_per_unit": 1}}
+    spec = parse_spec(d)
+    again = parse_spec(json.loads(canonical_json(spec)))
+    assert again == spec and spec_hash(again) == spec_hash(spec)
+    assert spec.shape[3] == len(spec.axes["c1"]) and (spec.axes["c1"] > 0).all()
