@@ -175,7 +175,10 @@ class _PollFastPath:
             prefix = f"{API_PREFIX}/campaigns/"
             if path.startswith(prefix) and "/" not in path[len(prefix):] and len(path) > len(prefix):
                 auth = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
-                body = self.lookup(path[len(prefix):], auth)
+                try:
+                    body = self.lookup(path[len(prefix):], auth)
+                except Exception:  # the route answers (and logs) it
+                    body = None
                 if body is not None:
                     await send({"type": "http.response.start", "status": 200,
                                 "headers": [(b"content-type", b"application/json"),

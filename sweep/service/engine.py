@@ -92,7 +92,13 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
             on_prepared(counts)
         if not campaign.pending:
             return RunOutcome("complete")
-        outcome = await _drive_units(campaign, client, stop, abort, cancel_timeout, counts, on_unit)
+        try:
+            outcome = await _drive_units(campaign, client, stop, abort, cancel_timeout, counts, on_unit)
+        except Exception as exc:
+            if not (abort.is_set() or getattr(client, "status", "running") != "running"):
+                raise
+            # the client went away under us (submit or nthreads on a closed client): not the campaign's fault
+            outcome = RunOutcome("lost", f"the dask client was lost ({type(exc).__name__}: {exc})"[:300])
         state = {"complete": "finished", "stopped": "stopped"}.get(outcome.kind, "interrupted")
         return outcome
     except BaseException:

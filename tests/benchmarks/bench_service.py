@@ -107,7 +107,7 @@ def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: b
     if latencies:
         lat = np.asarray(latencies) * 1000
         res.update(requests=len(lat), p50_ms=float(np.percentile(lat, 50)), p99_ms=float(np.percentile(lat, 99)),
-                   max_ms=float(lat.max()))
+                   max_ms=float(lat.max()), _latencies_ms=lat)
     return res
 
 
@@ -135,15 +135,18 @@ def main() -> None:
             svc.stop()
     quiet = [r["points_per_second"] for r in runs if not r["load"]]
     loaded = [r for r in runs if r["load"]]
+    pooled = np.concatenate([r.pop("_latencies_ms") for r in loaded])
     print(json.dumps({
         "warmup_points_per_second": warm["points_per_second"],
         "runs": runs,
         "quiet_points_per_second": float(np.mean(quiet)),
         "loaded_points_per_second": float(np.mean([r["points_per_second"] for r in loaded])),
         "throughput_ratio": float(np.mean([r["points_per_second"] for r in loaded]) / np.mean(quiet)),
-        "p99_ms": float(max(r["p99_ms"] for r in loaded)),
-        "p50_ms": float(np.mean([r["p50_ms"] for r in loaded])),
-        "requests": int(sum(r["requests"] for r in loaded)),
+        "p50_ms": float(np.percentile(pooled, 50)),  # over every request of every loaded run
+        "p99_ms": float(np.percentile(pooled, 99)),
+        "worst_run_p99_ms": float(max(r["p99_ms"] for r in loaded)),
+        "requests": int(pooled.size),
+        "load_average": os.getloadavg(),
     }, indent=1))
 
 
