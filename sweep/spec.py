@@ -247,10 +247,20 @@ def _field(loc: tuple) -> str:
     return out
 
 
+def _known_keys(loc: tuple) -> list[str]:
+    model: Any = CampaignSpec
+    for part in loc:
+        field = model.model_fields.get(part) if isinstance(part, str) else None
+        if field is None or not isinstance(field.annotation, type) or not issubclass(field.annotation, BaseModel):
+            return []
+        model = field.annotation
+    return list(model.model_fields)
+
+
 def _allowed(err: dict) -> str:
     t, ctx, msg = err["type"], err.get("ctx") or {}, err["msg"]
     if t == "extra_forbidden":
-        return "is not a known key"
+        return f"is not a known key (allowed: {', '.join(_known_keys(err['loc'][:-1]))})"
     if t == "missing":
         return "is required"
     if t in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
@@ -280,7 +290,7 @@ def _format_error(exc: ValidationError) -> str:
     what = _allowed(err)
     shown = err.get("input")
     got = ""
-    if err["type"] not in ("missing",) and not isinstance(shown, dict) and "(got" not in what:
+    if err["type"] not in ("missing", "extra_forbidden") and not isinstance(shown, dict) and "(got" not in what:
         got = f" (got {shown!r})"
     more = f"; and {len(exc.errors()) - 1} more problem(s)" if len(exc.errors()) > 1 else ""
     if not field:
