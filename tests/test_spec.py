@@ -188,3 +188,15 @@ def test_valid_specs_round_trip_through_json_with_a_stable_hash(omega, c1, h, ga
     again = parse_spec(json.loads(canonical_json(spec)))
     assert again == spec and spec_hash(again) == spec_hash(spec)
     assert spec.shape[3] == len(spec.axes["c1"]) and (spec.axes["c1"] > 0).all()
+
+
+def test_importing_sweep_does_not_import_dask_zarr_or_xarray():
+    import subprocess
+    import sys
+
+    code = ("import sys, sweep, sweep.spec, sweep.plan\n"
+            "heavy = [m for m in ('dask', 'distributed', 'zarr', 'xarray') if m in sys.modules]\n"
+            "assert not heavy, heavy\n"
+            "assert callable(sweep.run) and callable(sweep.resume) and callable(sweep.open_atlas)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
