@@ -120,7 +120,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
     trackers: set[asyncio.Task] = set()
     lost = forced = False
     deadline = None
-    computed = 0
+    computed = uncommitted = 0
 
     async def track(fut, unit) -> None:
         try:
@@ -174,10 +174,12 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                     counts["points_failed"] += res.points
                 if on_unit is not None:
                     on_unit(res, dict(counts))
-            elif not (forced or abort.is_set()):
-                lost = True  # cancelled by someone else than us: the client lost the scheduler
-                log.warning("%s: unit %s came back %s (%s); the campaign goes back to the queue",
-                            campaign.path.name, unit.name, status, exc)
+            else:  # cancelled: not committed, it stays pending
+                uncommitted += 1
+                if not (forced or abort.is_set()):
+                    lost = True  # cancelled by someone else than us: the client lost the scheduler
+                    log.warning("%s: unit %s came back %s (%s); the campaign goes back to the queue",
+                                campaign.path.name, unit.name, status, exc)
             with contextlib.suppress(Exception):
                 fut.release()
     finally:
@@ -186,7 +188,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                 await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 5)
         for task in list(trackers):
             task.cancel()
-    left = len(todo) + len(inflight)
+    left = len(todo) + len(inflight) + uncommitted
     if abort.is_set() or lost:
         return RunOutcome("lost", "the dask scheduler was lost" if lost else "aborted", computed, left)
     if stop.is_set() and left:

@@ -1,0 +1,88 @@
+"""The service's asynchronous driver on a real (in-process, asynchronous) dask cluster: a cancel stops
+submitting and, past the cancel timeout, cancels the units in flight, which then never commit; an abort
+returns at once; neither marks anything failed; a full run commits every unit."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from sweep import store as st_store
+from sweep.plan import DONE, FAILED, make_plan
+from sweep.service.engine import drive
+from sweep.spec import parse_spec
+from tests.test_service_support import tiny_spec
+
+pytestmark = [pytest.mark.cluster, pytest.mark.filterwarnings("ignore:Port .* is already in use:UserWarning")]
+
+
+def slow_spec(path) -> dict:
+    spec = tiny_spec(cells=40, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
+                                                                                  "num": 20})
+    spec["run"].update(c1_per_unit=4, store=str(path))  # 4 units of about a second each
+    return spec
+
+
+async def _with_client(body):
+    from distributed import Client, LocalCluster
+
+    async with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, asynchronous=True,
+                            dashboard_address=None) as cluster, Client(cluster, asynchronous=True) as client:
+        return await body(client)
+
+
+def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path):
+    path = tmp_path / "atlas.zarr"
+    spec = parse_spec(slow_spec(path))
+    plan = make_plan(spec)
+
+    async def body(client):
+        stop, abort = asyncio.Event(), asyncio.Event()
+        prepared = asyncio.Event()
+        task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=0.2,
+                                         on_prepared=lambda counts: prepared.set()))
+        await asyncio.wait_for(prepared.wait(), 60)
+        await asyncio.sleep(0.1)  # the first units are in flight
+        stop.set()
+        t0 = time.monotonic()
+        outcome = await asyncio.wait_for(task, 30)
+        return outcome, time.monotonic() - t0
+
+    outcome, seconds = asyncio.run(_with_client(body))
+    assert outcome.kind == "stopped" and outcome.units_left > 0
+    assert seconds < 10
+    time.sleep(3)  # the cancelled tasks' threads ran on: they must not have committed (the lock is gone)
+    states = st_store.scan(plan, path).states
+    assert not np.any(states == FAILED)
+    assert int((states == DONE).sum()) == outcome.units_computed
+
+
+def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
+    path = tmp_path / "atlas.zarr"
+    spec = parse_spec(slow_spec(path))
+    plan = make_plan(spec)
+
+    async def body(client):
+        stop, abort = asyncio.Event(), asyncio.Event()
+        prepared = asyncio.Event()
+        task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=60,
+                                         on_prepared=lambda counts: prepared.set()))
+        await asyncio.wait_for(prepared.wait(), 60)
+        abort.set()
+        t0 = time.monotonic()
+        first = await asyncio.wait_for(task, 10)
+        abort_seconds = time.monotonic() - t0
+        await asyncio.sleep(3)  # let the abandoned threads finish (they cannot commit)
+        seen = []
+        second = await drive(spec, path, client, stop=asyncio.Event(), abort=asyncio.Event(), cancel_timeout=60,
+                             on_unit=lambda res, counts: seen.append((res.unit.name, counts["units_done"])))
+        return first, abort_seconds, second, seen
+
+    first, abort_seconds, second, seen = asyncio.run(_with_client(body))
+    assert first.kind == "lost" and abort_seconds < 5
+    assert second.kind == "complete" and second.units_computed == len(seen)
+    assert [done for _, done in seen] == list(range(plan.n_units - len(seen) + 1, plan.n_units + 1))
+    assert np.all(st_store.scan(plan, path).states == DONE)
