@@ -360,6 +360,7 @@ def plot_power(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None, ax=N
     top delocalized states (both with ``threshold``). The inset zooms on the onset, where the paper's
     curve sits below the exact slope by 1 / (1 + rho^2).
     """
+    c1 = _pick(ds, "c1", c1)  # one omega line: c1 must be given unless the atlas has only one
     if ax is None:
         ax = Figure(figsize=(4.5, 3.6), layout="constrained").subplots()
     sl = select(ds, branch=branch, gamma=gamma, h=h, c1=c1)

@@ -245,6 +245,8 @@ def test_cli_plot_conservative_default_and_chart(atlases, tmp_path):
     (["--kind", "surface"], "`--kind` must be one of"),
     (["--kind", "spacetime"], "does not apply to an atlas"),
     (["--kind", "state", "--branch", "1", "--h", "0.05"], "needs `--omega` and `--c1`"),
+    (["--kind", "power", "--branch", "1", "--h", "0.05"], "`c1` must be given: the atlas has c1 = [0.3, 0.45"),
+    (["--kind", "power", "--branch", "1", "--h", "0.05", "--c1", "0.5"], "`c1` = 0.5 is not in the atlas"),
 ])
 def test_cli_plot_bad_input_exits_2_with_one_line(atlases, tmp_path, capsys, args, message):
     out = tmp_path / "x.png"
