@@ -163,11 +163,12 @@ class Campaign:
             extra = f", {n_failed} failed (retry with --retry-failed)" if n_failed and not self.retry_failed else ""
             self.say(f"store: {what} {os.fspath(self.path)}: {done} of {self.plan.n_units} units done{extra}, "
                      f"{len(self.pending)} to compute")
-            self._progress_doc = st_store.read_progress(self.path)
-            self._progress_doc.setdefault("runs", []).append(
-                {"run_id": self.lock.run_id, "started": time.time(), "updated": time.time(), "units": 0,
-                 "points": 0, "state": "running", "pid": os.getpid()})
-            st_store.write_progress(self.path, self._progress_doc)
+            if self.pending:  # a run that computes something is recorded for `sweep status`
+                self._progress_doc = st_store.read_progress(self.path)
+                self._progress_doc.setdefault("runs", []).append(
+                    {"run_id": self.lock.run_id, "started": time.time(), "updated": time.time(), "units": 0,
+                     "points": 0, "state": "running", "pid": os.getpid()})
+                st_store.write_progress(self.path, self._progress_doc)
         except BaseException:
             self.lock.release()
             if created_dir and not any(p.name != st_store.LOCK_NAME for p in self.path.iterdir()):
@@ -180,10 +181,13 @@ class Campaign:
             return
         try:
             self._close_bar()
-            if self._progress_doc.get("runs") and self.result is not None:
-                self._progress_doc["runs"][-1]["state"] = state
+            runs = self._progress_doc.get("runs")
+            if runs and runs[-1].get("run_id") == self.lock.run_id and self.result is not None:
+                runs[-1]["state"] = state
                 self._write_progress(time.time())
-            st_store.mark_updated(self.path)
+            r = self.result
+            if r is not None and (r.units_computed or r.units_failed or r.torn_units):
+                st_store.mark_updated(self.path)
         finally:
             self.lock.release()
 
@@ -245,6 +249,8 @@ class Campaign:
 
     def _write_progress(self, now: float) -> None:
         self._last_progress = now
+        if not self._progress_doc.get("runs"):
+            return
         run = self._progress_doc["runs"][-1]
         run.update(updated=now, units=self.result.units_computed + self.result.units_failed,
                    points=self.result.points_computed, seconds=self.result.wall_seconds or (now - run["started"]))
