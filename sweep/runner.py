@@ -374,7 +374,7 @@ def make_local_cluster(workers: int | None = None, *, dashboard_address: str | N
 
     for k, v in BLAS_ENV.items():
         os.environ.setdefault(k, v)
-    n = workers or os.cpu_count() or 1
+    n = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()) or 1
     # Ctrl-C in a terminal reaches the whole process group: the worker processes ignore SIGINT (inherited
     # at spawn; Python keeps an ignored SIGINT ignored), so that only the driver stops, and stops them.
     import signal
@@ -436,6 +436,7 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
 
                 cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
                 own_client = client = Client(cluster)
+        _check_workers_see_store(client, campaign.path)
         off = cluster is not None and dashboard_address is None
         campaign.say(f"dashboard: {'off' if off else _dashboard(client)}")
         result = campaign.run(client, stop=stop, on_unit=on_unit)
@@ -466,6 +467,19 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
                 cluster.close(timeout=10)
             except Exception:
                 pass
+
+
+def _check_workers_see_store(client, path: Path) -> None:
+    """Every worker must reach the store at the driver's absolute path (a shared filesystem)."""
+    target = os.path.join(os.path.abspath(path), "zarr.json")
+    try:
+        seen = client.run(os.path.exists, target)
+    except Exception:  # no workers yet, or they do not answer: the units will tell
+        return
+    blind = sorted(addr for addr, ok in seen.items() if not ok)
+    if blind:
+        raise ClusterError(f"{len(blind)} of {len(seen)} workers cannot see the store at {os.path.abspath(path)!r} "
+                           f"(e.g. {blind[0]}); the store must be on a filesystem shared by the driver and the workers")
 
 
 def _dashboard(client) -> str:
