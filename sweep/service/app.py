@@ -377,7 +377,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
                              owner: Annotated[str | None, Query(max_length=200,
                                                                 description="admins only")] = None,
                              limit: Annotated[int, Query(ge=1, le=200)] = 50,
-                             cursor: Annotated[str | None, Query(max_length=40, pattern=r"^[0-9]+$")] = None
+                             cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$")] = None
                              ) -> m.CampaignPage:
         where, params = ["number > ?"], [int(cursor) if cursor else 0]
         if not user.admin:
@@ -400,7 +400,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     async def get_campaign(cid: str, user: UserDep,
                            wait: Annotated[float, Query(ge=0, le=60, description="long poll: seconds to wait "
                                                         "for an event after `after_seq`")] = 0,
-                           after_seq: Annotated[int | None, Query(ge=0)] = None) -> m.Campaign:
+                           after_seq: Annotated[int | None, Query(ge=0, le=2**62)] = None) -> m.Campaign:
         row = visible(cid, user)
         deadline = time.monotonic() + wait
         while wait and row["last_seq"] <= (after_seq if after_seq is not None else row["last_seq"]):
@@ -479,12 +479,13 @@ def create_app(config: ServiceConfig) -> FastAPI:
                                  "(`id:` is the event number; resume with `Last-Event-ID`)",
                                  "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
     async def events(cid: str, request: Request, user: UserDep,
-                     after: Annotated[int, Query(ge=0, description="events after this number")] = 0,
+                     after: Annotated[int, Query(ge=0, le=2**62, description="events after this number")] = 0,
                      limit: Annotated[int, Query(ge=1, le=1000)] = 200,
                      last_event_id: Annotated[str | None, Header(max_length=20)] = None):
         row = visible(cid, user)
         if "text/event-stream" in request.headers.get("accept", ""):
-            start = int(last_event_id) if last_event_id and last_event_id.isdigit() else after
+            start = int(last_event_id) if last_event_id and last_event_id.isdigit() and len(last_event_id) < 19 \
+                else after
             return StreamingResponse(_stream(cid, user, start, request), media_type="text/event-stream",
                                      headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
         evs = db().events(cid, after, limit)
