@@ -33,7 +33,7 @@ USER_MAX_QUEUED = 3
 @pytest.fixture(scope="module")
 def held(tmp_path_factory):
     state = tmp_path_factory.mktemp("held-state")
-    users = ["u1", "u2", "u3", "u4", "u5", "u6"]
+    users = ["u1", "u2", "u3", "u4", "u5", "u6", "u7"]
     tokens = {u: add_token(state, u) for u in users}
     service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-running", "0",
                       "--user-max-queued", str(USER_MAX_QUEUED))
@@ -137,3 +137,43 @@ def test_queue_survives_a_restart_without_gaps(held):
 def test_non_loopback_bind_needs_a_token(tmp_path):
     r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", str(free_port()))
     assert r.returncode == 2 and "refusing to bind" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_event_stream_long_poll_and_cancel_command(held):
+    import threading
+    import time
+
+    import httpx
+
+    token = held.tokens["u7"]
+    with held.client(token) as c:
+        cid = c.post("/campaigns", json=tiny_spec(cells=10, h=[0.4])).json()["id"]
+        seq = c.get(f"/campaigns/{cid}").json()["seq"]
+        t0 = time.monotonic()
+        threading.Timer(1.0, lambda: sweep("cancel", cid, "--server", held.url,
+                                           env=child_env(SWEEP_TOKEN=token))).start()
+        camp = c.get(f"/campaigns/{cid}", params={"wait": 30, "after_seq": seq}).json()
+        assert camp["seq"] > seq and 0.9 < time.monotonic() - t0 < 15  # woken by the change, not the timeout
+        wait_state(c, cid, "cancelled", timeout=10)
+        total = c.get(f"/campaigns/{cid}").json()["seq"]
+
+    def stream(**headers) -> list[tuple[str, str]]:
+        out = []
+        with httpx.stream("GET", f"{held.url}/v1/campaigns/{cid}/events", timeout=30,
+                          headers={"Authorization": f"Bearer {token}", "Accept": "text/event-stream", **headers}) as r:
+            assert r.headers["content-type"].startswith("text/event-stream")
+            fields = {}
+            for line in r.iter_lines():
+                if not line:
+                    if "event" in fields:
+                        out.append((fields.get("id", ""), fields["event"]))
+                    fields = {}
+                elif ":" in line and not line.startswith(":"):
+                    k, _, v = line.partition(":")
+                    fields[k] = v.strip()
+        return out
+
+    full = stream()
+    assert [i for i, _ in full[:-1]] == [str(n) for n in range(1, total + 1)] and full[-1][1] == "end"
+    resumed = stream(**{"Last-Event-ID": "2"})
+    assert [i for i, _ in resumed[:-1]] == [str(n) for n in range(3, total + 1)]
