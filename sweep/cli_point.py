@@ -9,36 +9,37 @@ import math
 from sweep.errors import InputError
 from sweep.validate import choice, finite, positive, positive_int
 
-__all__ = ["register", "point_summary", "add_state_arguments", "state_parameters"]
+__all__ = ["register", "point_summary", "add_state_arguments", "state_parameters", "float_arg", "int_arg"]
 
 
-def _float(text: str) -> float:
+def float_arg(text: str) -> float:
     try:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
-def _int(text: str) -> int:
+def int_arg(text: str) -> int:
     try:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
-def add_state_arguments(p: argparse.ArgumentParser) -> None:
-    """The arguments that name one state (shared with ``sweep simulate``)."""
-    p.add_argument("--omega", type=_float, required=True, help="detuning omega")
-    p.add_argument("--c1", type=_float, required=True, help="intra-cell coupling c1 (0 < c1 < c2)")
-    p.add_argument("--h", type=_float, default=0.0, help="parametric drive h (default 0)")
-    p.add_argument("--gamma", type=_float, default=0.0, help="damping Gamma >= 0 (default 0)")
-    p.add_argument("--branch", type=_int, default=1, help="phase-locked branch s: 1 or -1 (default 1)")
-    p.add_argument("--cells", type=_int, default=50, help="unit cells N (default 50)")
-    p.add_argument("--c2", type=_float, default=1.0, help="inter-cell coupling c2 (default 1)")
+def add_state_arguments(p, solver: bool = True) -> None:
+    """The arguments that name one state (shared with ``sweep simulate``); ``p`` may be an argument group."""
+    p.add_argument("--omega", type=float_arg, required=True, help="detuning omega")
+    p.add_argument("--c1", type=float_arg, required=True, help="intra-cell coupling c1 (0 < c1 < c2)")
+    p.add_argument("--h", type=float_arg, default=0.0, help="parametric drive h (default 0)")
+    p.add_argument("--gamma", type=float_arg, default=0.0, help="damping Gamma >= 0 (default 0)")
+    p.add_argument("--branch", type=int_arg, default=1, help="phase-locked branch s: 1 or -1 (default 1)")
+    p.add_argument("--cells", type=int_arg, default=50, help="unit cells N (default 50)")
+    p.add_argument("--c2", type=float_arg, default=1.0, help="inter-cell coupling c2 (default 1)")
     p.add_argument("--boundary", default="paper", help="'paper' (2N-1 sites, default) or 'open' (2N sites)")
     p.add_argument("--method", default="phase-locked", help="'phase-locked' (default) or 'general'")
-    p.add_argument("--tol", type=_float, default=1e-10, help="Newton tolerance on the residual (max norm)")
-    p.add_argument("--max-iter", type=_int, default=30, help="Newton iterations per point")
+    if solver:
+        p.add_argument("--tol", type=float_arg, default=1e-10, help="Newton tolerance on the residual (max norm)")
+        p.add_argument("--max-iter", type=int_arg, default=30, help="Newton iterations per point")
 
 
 def state_parameters(args) -> dict:

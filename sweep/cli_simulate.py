@@ -9,30 +9,18 @@ before anything is computed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
+from sweep.cli_point import add_state_arguments
+from sweep.cli_point import float_arg as _float
+from sweep.cli_point import int_arg as _int
 from sweep.errors import InputError
 
 __all__ = ["register", "run"]
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
-
-
-def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
 def register(subparsers) -> None:
@@ -42,15 +30,7 @@ def register(subparsers) -> None:
                     "(eq:ssh-pddnls) or in the full pendulum chain (eq:nondim). Times are the reduced "
                     "model's slow time T = eps^2 t / 2.")
     state = p.add_argument_group("state (as for `sweep point`)")
-    state.add_argument("--omega", type=_float, required=True, help="detuning omega")
-    state.add_argument("--c1", type=_float, required=True, help="intra-cell coupling c1 (0 < c1 < c2)")
-    state.add_argument("--h", type=_float, default=0.0, help="parametric drive h (default 0)")
-    state.add_argument("--gamma", type=_float, default=0.0, help="damping Gamma >= 0 (default 0)")
-    state.add_argument("--branch", type=_int, default=1, help="phase-locked branch s: 1 or -1 (default 1)")
-    state.add_argument("--cells", type=_int, default=50, help="unit cells N (default 50)")
-    state.add_argument("--c2", type=_float, default=1.0, help="inter-cell coupling c2 (default 1)")
-    state.add_argument("--boundary", default="paper", help="'paper' (2N-1 sites, default) or 'open' (2N sites)")
-    state.add_argument("--method", default="phase-locked", help="'phase-locked' (default) or 'general'")
+    add_state_arguments(state, solver=False)
     run_ = p.add_argument_group("evolution")
     run_.add_argument("--model", default="reduced", help="'reduced' (default) or 'kg' (Klein-Gordon chain)")
     run_.add_argument("--eps", type=_float, default=0.02, help="epsilon of the chain (default 0.02)")
