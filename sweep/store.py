@@ -546,15 +546,17 @@ def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray
             raise StoreError(f"unit {unit.name}: `{name}` has shape {np.shape(arrays[name])}, the region is {expected}")
     _check_lock(path, run_id, unit)
     # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates).
-    # write_empty_chunks through zarr's config rather than to_zarr(write_empty_chunks=True): the same effect
-    # (all-NaN chunks are stored), without xarray re-opening every array from disk.
+    # All-NaN chunks must be stored: zarr's `array.write_empty_chunks` is set for the whole (worker) process,
+    # not in a context (a context would be restored under a concurrent task in another thread), and not
+    # with to_zarr(write_empty_chunks=True), which makes xarray re-open every array from disk.
     import zarr
 
+    if not zarr.config.get("array.write_empty_chunks"):
+        zarr.config.set({"array.write_empty_chunks": True})
     kw = {"region": unit.region, "mode": "r+", "consolidated": True, "zarr_format": 3}
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        _region_dataset(unit, arrays, [name for name in variables if name != "status"]).to_zarr(os.fspath(path), **kw)
-        _check_lock(path, run_id, unit)
-        _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
+    _region_dataset(unit, arrays, [name for name in variables if name != "status"]).to_zarr(os.fspath(path), **kw)
+    _check_lock(path, run_id, unit)
+    _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
 
 
 def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
