@@ -133,9 +133,9 @@ def status_report(path: Path) -> dict:
     spec = st_store.read_spec(path)
     plan = make_plan(spec)
     scan = st_store.scan(plan, path)
-    points_per_unit = np.zeros(plan.unit_shape, dtype=np.int64)
-    for unit in plan.units():
-        points_per_unit[unit.index] = plan.points(unit)
+    nblocks, cpu, n_c1 = plan.unit_shape[3], plan.chunks[3], plan.shape[3]
+    block = np.minimum(cpu, n_c1 - cpu * np.arange(nblocks)) * plan.shape[4]
+    points_per_unit = np.broadcast_to(block, plan.unit_shape)
     progress = st_store.read_progress(path)
     runs = progress.get("runs", [])
     elapsed = sum(max(r.get("updated", 0) - r.get("started", 0), 0) for r in runs)

@@ -463,6 +463,12 @@ def scan(plan: Plan, path: Path) -> ScanResult:
     async def read_all():
         return await asyncio.gather(*(read(u) for u in units))
 
+    if len(units) * 4 >= plan.n_units:  # mostly written: one read of the whole array is quicker
+        try:
+            status = np.asarray(arr[...])
+            return ScanResult(unit_states(plan, status), [], status)
+        except Exception:  # a chunk does not decode: find which, unit by unit
+            status = np.zeros(plan.shape, dtype=np.int8)
     for unit, values in (sync(read_all()) if units else []):
         if values is None:
             torn.append(unit)
