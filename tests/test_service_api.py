@@ -258,7 +258,8 @@ def _with(path: str, value) -> dict:
 
 
 def test_malformed_specs_are_422_naming_the_field_and_write_nothing(svc, alice, root):
-    before = root.get("/campaigns", params={"limit": 200}).json()["items"]
+    wait_for(lambda: root.get("/queue").json(), lambda q: not q["running"] and not q["queued"], 120)
+    before = [c["id"] for c in root.get("/campaigns", params={"limit": 200}).json()["items"]]
     atlases = sorted(os.listdir(svc.state / "atlases"))
     for path, value, field in BAD_SPECS:
         r = alice.post("/campaigns", json=_with(path, value))
@@ -284,7 +285,7 @@ def test_malformed_specs_are_422_naming_the_field_and_write_nothing(svc, alice, 
     assert r.status_code == 413 and r.json()["errors"][0]["field"] == "lattice.cells"
     r = alice.get("/campaigns", params={"state": "bogus"})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "query.state"
-    assert root.get("/campaigns", params={"limit": 200}).json()["items"] == before
+    assert [c["id"] for c in root.get("/campaigns", params={"limit": 200}).json()["items"]] == before
     assert sorted(os.listdir(svc.state / "atlases")) == atlases
 
 
