@@ -64,6 +64,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the campaign service (HTTP API under /v1)")
     p.add_argument("--state", metavar="DIR", help="state directory on a local disk (default $SWEEP_STATE or "
                                                   "./sweep-state)")
+    p.add_argument("--atlas-dir", metavar="DIR", help="where the atlases go (default STATE/atlases); with workers "
+                                                      "on other hosts, a filesystem they share")
     p.add_argument("--host", default=d.host, help=f"address to bind (default {d.host}; a non-loopback address "
                                                   f"needs a token)")
     p.add_argument("--port", type=_nonnegative("--port"), default=d.port, help=f"port (default {d.port})")
@@ -194,7 +196,8 @@ def _serve(args) -> int:
                            workers=args.workers, max_running=args.max_running, user_max_queued=args.user_max_queued,
                            user_max_running=args.user_max_running, max_points=args.max_points,
                            max_cells=args.max_cells, max_body_bytes=args.max_body_bytes,
-                           cancel_timeout=args.cancel_timeout)
+                           cancel_timeout=args.cancel_timeout,
+                           atlas_root=Path(args.atlas_dir).resolve() if args.atlas_dir else None)
     db = _open_db(args)
     try:
         has_tokens = db.has_tokens()

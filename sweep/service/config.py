@@ -38,9 +38,11 @@ class ServiceConfig:
     def db_path(self) -> Path:
         return self.state_dir / "sweep-service.sqlite"
 
+    atlas_root: Path | None = None  # where the atlases go (default <state>/atlases); shared with remote workers
+
     @property
     def atlas_dir(self) -> Path:
-        return self.state_dir / "atlases"
+        return self.atlas_root or self.state_dir / "atlases"
 
     @property
     def log_path(self) -> Path:

@@ -92,6 +92,7 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
             on_prepared(counts)
         if not campaign.pending:
             return RunOutcome("complete")
+        await _check_workers_see_store(client, campaign.path)
         try:
             outcome = await _drive_units(campaign, client, stop, abort, cancel_timeout, counts, on_unit)
         except Exception as exc:
@@ -106,6 +107,21 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
         raise
     finally:
         await asyncio.shield(asyncio.to_thread(campaign.close, state))
+
+
+async def _check_workers_see_store(client, path: Path) -> None:
+    """Every worker must reach the store at the service's absolute path (as ``run_campaign`` checks)."""
+    from sweep.errors import ClusterError
+
+    target = os.path.join(os.path.abspath(path), "zarr.json")
+    try:
+        seen = await asyncio.wait_for(client.run(os.path.exists, target), 30)
+    except Exception:  # no workers yet, or they do not answer: the units will tell
+        return
+    blind = sorted(addr for addr, ok in seen.items() if not ok)
+    if blind:
+        raise ClusterError(f"{len(blind)} of {len(seen)} workers cannot see the store at {os.path.abspath(path)!r} "
+                           f"(e.g. {blind[0]}); put the atlases on a filesystem they share (`sweep serve --atlas-dir`)")
 
 
 async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: asyncio.Event, cancel_timeout: float,
