@@ -41,7 +41,9 @@ def _int(text: str) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("plot", help="figures from an atlas (heatmap, P(omega), state, chart) or a simulation",
-                              description=__doc__.splitlines()[0])
+                              description="Draw a figure from an atlas store (max Re lambda heatmap, both branches, "
+                                          "P versus omega, stability chart, one state) or from a simulation "
+                                          "dataset (space-time amplitude), to PNG or PDF.")
     p.add_argument("store", help="an atlas store (sweep run) or a simulation dataset (.nc/.zarr of sweep simulate)")
     p.add_argument("--kind", default=None, help=f"one of {', '.join(KINDS)} (default: heatmap for an atlas, "
                    "spacetime for a simulation)")
@@ -54,7 +56,7 @@ def register(subparsers) -> None:
     p.add_argument("--x", default="omega", help="heatmap abscissa: 'omega' (default) or 'nu' (nu_s = omega - s chi)")
     p.add_argument("--scale", default="symlog", help="heatmap colour scale: 'symlog' (default) or 'linear'")
     p.add_argument("--tol", type=_float, default=None, help="stability tolerance on max Re lambda (default 1e-6)")
-    p.add_argument("--dpi", type=_int, default=130)
+    p.add_argument("--dpi", type=_int, default=130, help="resolution of a PNG (default 130)")
     p.set_defaults(func=run_plot)
 
     q = subparsers.add_parser("paper", help="regenerate every figure of the paper from the built-in specs",

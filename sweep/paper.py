@@ -48,7 +48,7 @@ PAPER_OMEGA = 0.37
 EPS = 0.02
 # --quick: every {start, stop, num} axis keeps every QUICK["stride"]-th point, lattices have QUICK["cells"] cells
 QUICK = {"stride": 5, "cells": 20}
-SIM = {"full": {"T": 200.0, "samples": 401}, "quick": {"T": 100.0, "samples": 201}}
+SIM = {"full": {"T": 200.0, "samples": 401}, "quick": {"T": 60.0, "samples": 121}}
 
 
 # --------------------------------------------------------------------------- specs
