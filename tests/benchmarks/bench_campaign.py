@@ -66,6 +66,11 @@ def main() -> int:
               f"overhead {r.overhead:.1%} (writes alone {r.write_seconds / r.compute_seconds:.1%}); "
               f"compute CPU {r.cpu_seconds:.1f} s = {r.cpu_seconds / r.compute_seconds:.0%} of compute wall "
               f"(below 100 %: the cores are shared with other processes)")
+    for n, r in results.items():
+        writes = sorted(u.write_seconds for u in r.units)
+        print(f"{n} worker(s): unit writes median {1e3 * writes[len(writes) // 2]:.0f} ms, "
+              f"max {1e3 * writes[-1]:.0f} ms; "
+              f"unit compute median {sorted(u.compute_seconds for u in r.units)[len(r.units) // 2]:.2f} s")
     scaling = results[2].points_per_second / results[1].points_per_second
     print(f"scaling 2 vs 1 worker: {scaling:.2f}x (target >= 1.7x)")
     share = {n: r.cpu_seconds / r.compute_seconds for n, r in results.items()}
