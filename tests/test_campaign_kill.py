@@ -33,11 +33,10 @@ from workers import status as st
 pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
 
-def long_spec(store) -> dict:
+def long_spec(store, n_omega: int = 120) -> dict:
     """32 units of about 0.1 s each: a few seconds on 2 workers, long enough to kill something mid-way."""
-    spec = spec_dict(store, omega={"start": -0.1, "stop": 0.6, "num": 120}, c1={"start": 0.1, "stop": 0.85, "num": 16},
-                     h=[0.05, 0.07])
-    return spec
+    return spec_dict(store, omega={"start": -0.1, "stop": 0.6, "num": n_omega},
+                     c1={"start": 0.1, "stop": 0.85, "num": 16}, h=[0.05, 0.07])
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +114,7 @@ def test_sigkill_of_the_driver_then_resume_computes_only_the_missing_units(tmp_p
 
 
 def test_a_second_concurrent_run_is_refused(tmp_path):
-    spec = long_spec(tmp_path / "atlas.zarr")
+    spec = long_spec(tmp_path / "atlas.zarr", n_omega=400)  # about 10 s on one worker: time for two refusals
     path = Path(spec["run"]["store"])
     spec_file = write_spec(tmp_path / "spec.json", spec)
     first = subprocess.Popen(sweep_cmd("run", str(spec_file), "--workers", "1", "--dashboard", "none", "--no-progress"),
