@@ -550,6 +550,9 @@ def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray
     for name in variables:
         if np.shape(arrays[name]) != expected:
             raise StoreError(f"unit {unit.name}: `{name}` has shape {np.shape(arrays[name])}, the region is {expected}")
+    if (np.asarray(arrays["status"]) == st.NOT_COMPUTED).any():  # would never count as committed
+        raise StoreError(f"unit {unit.name}: the computed status holds the fill value {st.NOT_COMPUTED} "
+                         f"(not computed) at some points; not committing")
     _check_lock(path, run_id, unit)
     # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates).
     # All-NaN chunks must be stored: zarr's `array.write_empty_chunks` is set for the whole (worker) process,
