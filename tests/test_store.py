@@ -215,3 +215,31 @@ def test_an_interrupted_template_is_rebuilt(template):
     (path / "power" / "zarr.json").unlink()
     assert st_store.create_or_open(spec, path) is True
     assert xr.open_zarr(path)["power"].shape == plan.shape
+
+
+# The on-disk contract users' xarray code depends on (DESIGN.md): change it only on purpose.
+GOLDEN_SCHEMA = {
+    "dims": ["branch", "gamma", "h", "c1", "omega"],
+    "coords": {"branch": "int8", "gamma": "float64", "h": "float64", "c1": "float64", "omega": "float64"},
+    "variables": {"max_re_lambda": "float64", "leading_imag": "float64", "power": "float64",
+                  "power_paper": "float64", "edge_amplitude": "float64", "localization": "float64",
+                  "mode_localization": "float64", "newton_iterations": "int32", "residual": "float64",
+                  "status": "int8"},
+    "flag_values": [0, 1, 2, 3, 4, 5, 6, 7],
+    "flag_meanings": "not_computed ok below_onset no_phase_locked_state not_topological not_converged "
+                     "branch_ended failed",
+}
+
+
+def test_the_atlas_schema_is_pinned(template):
+    spec, plan, path, _ = template
+    ds = xr.open_zarr(path)
+    assert list(ds["status"].dims) == GOLDEN_SCHEMA["dims"]
+    assert {k: str(v.dtype) for k, v in ds.coords.items()} == GOLDEN_SCHEMA["coords"]
+    assert {k: str(v.dtype) for k, v in ds.data_vars.items()} == GOLDEN_SCHEMA["variables"]
+    for name in ds.data_vars:
+        assert list(ds[name].dims) == GOLDEN_SCHEMA["dims"], name
+    assert ds["status"].attrs["flag_values"] == GOLDEN_SCHEMA["flag_values"]
+    assert ds["status"].attrs["flag_meanings"] == GOLDEN_SCHEMA["flag_meanings"]
+    zarr_format = json.loads((path / "zarr.json").read_text())["zarr_format"]
+    assert zarr_format == 3
