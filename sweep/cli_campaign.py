@@ -181,8 +181,11 @@ def _status(args) -> int:
     if rep["status_counts"]:
         print("statuses " + ", ".join(f"{k} {v:,}" for k, v in rep["status_counts"].items()))
     rate = f", {last['points_per_second']:,.0f} points/s" if last["points_per_second"] else ""
-    print(f"runs     {rep['runs']}, {rep['elapsed_seconds']:.0f} s elapsed; last: {last['state']}, "
-          f"{last['points']:,} points in {last['seconds']:.0f} s{rate}")
+    if rep["runs"]:
+        print(f"runs     {rep['runs']}, {rep['elapsed_seconds']:.0f} s elapsed; last: {last['state']}, "
+              f"{last['points']:,} points in {last['seconds']:.0f} s{rate}")
+    else:
+        print("runs     none recorded")
     if rep["running"]:
         print(f"running  {rep['running']}")
     return 0
