@@ -36,9 +36,11 @@ def resume(store, *, workers: int | None = None, scheduler: str | None = None, p
 
 
 def open_atlas(store) -> xarray.Dataset:
-    """The atlas as a plain xarray Dataset, read lazily (the same as ``xarray.open_zarr(store)``)."""
-    import xarray as xr
+    """The atlas as a plain xarray Dataset, read lazily (the same as ``xarray.open_zarr(store)``).
 
-    from sweep.store import store_path
+    ``store``: a local path or a URL (``s3://bucket/atlas.zarr``; credentials and endpoint from the
+    standard environment, e.g. AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL).
+    """
+    from sweep.store import open_dataset
 
-    return xr.open_zarr(str(store_path(store)), consolidated=True)
+    return open_dataset(store)

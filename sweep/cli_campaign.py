@@ -37,6 +37,12 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--scheduler", metavar="ADDRESS", help="address of a running dask scheduler (tcp://host:port)")
     g.add_argument("--workers", type=_positive("--workers"), metavar="N",
                    help="worker processes of the embedded LocalCluster (default: one per core)")
+    g.add_argument("--cluster", metavar="CONFIG",
+                   help="start a cluster from a deploy config (e.g. deploy/slurm/cluster.yaml; dask-jobqueue)")
+    p.add_argument("--tls-config", metavar="FILE",
+                   help="dask TLS config for a tls:// --scheduler (the layout of deploy/tls/dask-tls.yaml)")
+    p.add_argument("--break-lock", action="store_true",
+                   help="replace a lock held by a run on another host (only if no run is active there)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--retry-failed", action="store_true", help="compute again the units marked failed")
     p.add_argument("--dashboard", default=":8787", metavar="ADDRESS",
@@ -68,6 +74,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("verify", help="check every committed unit's chunks; --repair uncommits bad units")
     p.add_argument("store", metavar="STORE")
     p.add_argument("--repair", action="store_true", help="uncommit units with bad chunks (resume recomputes them)")
+    p.add_argument("--break-lock", action="store_true", help="with --repair: replace a lock of another host")
     p.set_defaults(func=_verify)
 
 
@@ -82,8 +89,15 @@ def _sigterm_to_interrupt() -> None:
 
 
 def _campaign_kwargs(args) -> dict:
+    """The run_campaign arguments; deploy and TLS configs are read and checked here (exit 2, nothing touched)."""
+    from sweep import deploy
+
+    if args.tls_config is not None and args.scheduler is None:
+        raise InputError("`--tls-config` applies to `--scheduler tls://...` only")
     return {"workers": args.workers, "scheduler": args.scheduler, "progress": not args.no_progress,
-            "retry_failed": args.retry_failed,
+            "retry_failed": args.retry_failed, "break_lock": args.break_lock,
+            "cluster_config": None if args.cluster is None else deploy.load_cluster_config(args.cluster),
+            "tls_config": None if args.tls_config is None else deploy.load_tls_config(args.tls_config),
             "dashboard_address": None if args.dashboard.lower() == "none" else args.dashboard}
 
 
@@ -98,31 +112,44 @@ def _run(args) -> int:
     from sweep.spec import check_size
 
     check_size(spec)
+    from sweep.store import store_path
+
+    store_path(spec.run.store)  # a URL whose fsspec package is missing: one line, before anything is touched
+    kwargs = _campaign_kwargs(args)
     _sigterm_to_interrupt()
     from sweep.runner import run_campaign
 
-    return _exit_code(run_campaign(spec, **_campaign_kwargs(args)))
+    return _exit_code(run_campaign(spec, **kwargs))
 
 
-def _existing_store(text: str) -> Path:
+def _existing_store(text: str) -> Path | str:
+    """A local Path or a URL string of an existing atlas (InputError otherwise)."""
+    from sweep.storage import location
     from sweep.store import store_path
 
     path = store_path(text)
-    if not (path / "zarr.json").exists():
-        raise InputError(f"`STORE`: no atlas at {text!r} (expected a directory with zarr.json)")
+    try:
+        there = location(path).exists("zarr.json")
+    except Exception as exc:  # e.g. no bucket, no credentials: say it in one line
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"`STORE`: cannot read {text!r}: {msg}") from None
+    if not there:
+        what = "an object prefix" if isinstance(path, str) else "a directory"
+        raise InputError(f"`STORE`: no atlas at {text!r} (expected {what} with zarr.json)")
     return path
 
 
 def _resume(args) -> int:
     path = _existing_store(args.store)
+    kwargs = _campaign_kwargs(args)
     _sigterm_to_interrupt()
     from sweep.runner import resume_campaign
 
-    return _exit_code(resume_campaign(path, **_campaign_kwargs(args)))
+    return _exit_code(resume_campaign(path, **kwargs))
 
 
 # ---------------------------------------------------------------- status
-def status_report(path: Path) -> dict:
+def status_report(path) -> dict:
     """Counts of units and points by state, the runs' elapsed time and rate (what ``sweep status`` prints)."""
     import numpy as np
 
@@ -258,7 +285,7 @@ def _verify(args) -> int:
         print(f"{len(bad)} bad unit(s); `sweep verify --repair {os.fspath(path)}` uncommits them, "
               f"then `sweep resume` recomputes them", file=sys.stderr)
         return 1
-    with st_store.StoreLock(path) as lock:
+    with st_store.StoreLock(path, break_lock=args.break_lock) as lock:
         if lock.notice:
             print(lock.notice, file=sys.stderr)
         st_store.remove_partials(path)

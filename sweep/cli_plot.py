@@ -73,6 +73,16 @@ def register(subparsers) -> None:
 def _open(path: str):
     import xarray as xr
 
+    from sweep.storage import is_url
+
+    if is_url(path):  # an atlas in object storage
+        from sweep.store import open_dataset, store_path
+
+        store_path(path)  # the fsspec package of the protocol is there
+        try:
+            return open_dataset(path)
+        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input path here
+            raise InputError(f"`store`: {path!r} is not an atlas ({type(exc).__name__})") from None
     p = Path(path)
     if not p.exists():
         raise InputError(f"`store`: no such file or directory: {path!r}")

@@ -5,6 +5,9 @@ A config is YAML (or TOML) with ``kind`` (slurm, pbs, sge, lsf, htcondor, oar, m
 ``workers`` (a fixed scale) or ``adapt`` (keyword arguments of ``cluster.adapt``). Examples are in
 ``deploy/``. Building a jobqueue cluster object starts only a local scheduler; jobs are submitted
 when it is scaled, so ``job_script`` works offline.
+
+:func:`load_tls_config` reads a dask TLS config file (the layout of ``deploy/tls/dask-tls.yaml``) for
+``sweep run --scheduler tls://... --tls-config FILE``.
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ from typing import Any
 
 from sweep.errors import ClusterError, InputError
 
-__all__ = ["JOBQUEUE_KINDS", "load_cluster_config", "build_cluster", "job_script", "start_cluster"]
+__all__ = ["JOBQUEUE_KINDS", "load_cluster_config", "build_cluster", "job_script", "start_cluster",
+           "load_tls_config"]
 
 JOBQUEUE_KINDS = {
     "slurm": "SLURMCluster",
@@ -113,3 +117,45 @@ def start_cluster(cfg: dict[str, Any]):
         cluster.close()
         raise ClusterError(f"could not scale the {cfg['kind']} cluster: {exc}") from exc
     return cluster
+
+
+TLS_FILE_KEYS = ("ca-file", "cert", "key")
+
+
+def load_tls_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``distributed.comm`` keys of a dask TLS config file, dotted, for ``dask.config.set``.
+
+    Relative certificate paths are taken relative to the folder of the file (so that
+    ``--tls-config deploy/tls/dask-tls.yaml`` works from anywhere); missing files are an InputError.
+    """
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"`--tls-config` must name a dask config file (no file {os.fspath(p)!r}).")
+    try:
+        cfg = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"`--tls-config` {os.fspath(p)!r} does not parse: {str(exc).splitlines()[0]}") from None
+    comm = (cfg or {}).get("distributed", {}).get("comm") if isinstance(cfg, dict) else None
+    if not isinstance(comm, dict) or not isinstance(comm.get("tls"), dict):
+        raise InputError(f"`--tls-config` {os.fspath(p)!r} has no `distributed.comm.tls` section "
+                         f"(see deploy/tls/dask-tls.yaml).")
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, node: Any) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}", v)
+            return
+        if prefix.rsplit(".", 1)[-1] in TLS_FILE_KEYS and isinstance(node, str):
+            f = Path(node).expanduser()
+            f = f if f.is_absolute() else (p.parent / f)
+            if not f.is_file():
+                raise InputError(f"`--tls-config` {os.fspath(p)!r}: `{prefix.removeprefix('distributed.comm.')}` "
+                                 f"names no file ({os.fspath(f)!r}).")
+            node = os.fspath(f.resolve())
+        out[prefix] = node
+
+    walk("distributed.comm", comm)
+    return out

@@ -23,15 +23,15 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sweep import store as st_store
-from sweep.errors import ClusterError, StoreError
+from sweep.errors import ClusterError, InputError, StoreError
 from sweep.plan import DONE, FAILED, PENDING, Plan, Unit, make_plan, pending_units
 from sweep.spec import CampaignSpec, check_size, load_spec, parse_spec
+from sweep.storage import location
 from workers import status as st
 
 __all__ = ["UnitResult", "CampaignResult", "Campaign", "run_campaign", "run_unit", "make_local_cluster",
@@ -117,14 +117,15 @@ class Campaign:
     """One campaign on one store: prepare (lock, template, scan), run on a client, close."""
 
     def __init__(self, spec: CampaignSpec, *, retry_failed: bool = False, progress: bool = True,
-                 say: Callable[[str], None] | None = _say):
+                 say: Callable[[str], None] | None = _say, break_lock: bool = False):
         self.spec = spec
         self.plan: Plan = make_plan(spec)
-        self.path = st_store.store_path(spec.run.store)
+        self.path = st_store.store_path(spec.run.store)  # a Path (local store) or a URL string
+        self.loc = location(self.path)
         self.retry_failed = retry_failed
         self.progress = progress
         self.say = say or (lambda msg: None)
-        self.lock = st_store.StoreLock(self.path)
+        self.lock = st_store.StoreLock(self.path, break_lock=break_lock)
         self.pending: list[Unit] = []
         self.result: CampaignResult | None = None
         self._params_common = {
@@ -140,7 +141,7 @@ class Campaign:
     def prepare(self) -> Campaign:
         est = check_size(self.spec)
         self.say(f"plan: {est}")
-        created_dir = not self.path.exists()
+        created_dir = not self.loc.remote and not self.loc.exists()
         self.lock.acquire()
         try:
             if self.lock.notice:
@@ -171,8 +172,8 @@ class Campaign:
                 st_store.write_progress(self.path, self._progress_doc)
         except BaseException:
             self.lock.release()
-            if created_dir and not any(p.name != st_store.LOCK_NAME for p in self.path.iterdir()):
-                self.path.rmdir()
+            if created_dir and not any(name != st_store.LOCK_NAME for name in self.loc.entries()):
+                self.loc.path.rmdir()
             raise
         return self
 
@@ -199,8 +200,23 @@ class Campaign:
     # ---- bookkeeping shared by both drivers
     def _submit_args(self, unit: Unit) -> tuple:
         params = dict(self._params_common, c1=self.spec.axes["c1"][unit.c1_start:unit.c1_stop])
-        # an absolute path: workers elsewhere do not share the driver's working directory
-        return (run_unit, os.path.abspath(self.path), unit, params, self.lock.run_id)
+        # an absolute path (workers elsewhere do not share the driver's working directory), or the URL
+        return (run_unit, self.loc.for_workers(), unit, params, self.lock.run_id)
+
+    def _stale_run(self, error: BaseException | None) -> bool:
+        """A result of a task that ran for another run (a reused key): nothing was committed."""
+        return isinstance(error, st_store.StaleRunError) or (
+            isinstance(error, StoreError) and "no longer holds the lock" in str(error)
+            and self.lock.run_id not in str(error))
+
+    def _resubmit_key(self, unit: Unit, resubmitted: set) -> str | None:
+        """The fresh key for one resubmission of a unit whose result came from another run's task, or None."""
+        if unit.index in resubmitted:
+            return None
+        resubmitted.add(unit.index)
+        self.say(f"unit {unit.name}: its task key was still held by a task of an earlier run; "
+                 f"resubmitted under a fresh key")
+        return self.plan.key(unit) + "-r1"
 
     def _window(self, threads: int) -> int:
         return self.spec.run.window or 2 * max(threads, 1) + 2
@@ -217,6 +233,16 @@ class Campaign:
     def _finish(self, unit: Unit, status: str, value: Any, error: BaseException | None,
                 on_unit: Callable | None) -> UnitResult:
         points = self.plan.points(unit)
+        if status != "finished" and self._stale_run(error):
+            # the task ran for an earlier run that lost the lock (a reused key): it committed nothing and
+            # the unit stays pending for the next run; never commit it as failed
+            self.say(f"unit {unit.name}: its task belonged to a run that no longer holds the lock; "
+                     f"not committed, it stays pending (`sweep resume` computes it)")
+            self.result.units_lost += 1
+            res = UnitResult(unit, 0, False, error=str(error).splitlines()[0])
+            if on_unit is not None:
+                on_unit(res)
+            return res
         if status == "finished":
             res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"],
                              cpu_seconds=value.get("cpu_seconds", 0.0))
@@ -273,9 +299,12 @@ class Campaign:
         inflight: dict[Any, Any] = {}
         t0 = time.perf_counter()
 
-        def submit_one(ac):
-            unit = todo.pop()
-            fut = client.submit(*self._submit_args(unit), key=self.plan.key(unit), retries=retries, pure=False)
+        resubmitted: set = set()
+
+        def submit_one(ac, unit=None, key=None):
+            unit = unit or todo.pop()
+            fut = client.submit(*self._submit_args(unit), key=key or self.plan.key(unit), retries=retries,
+                                pure=False)
             futures[fut.key] = unit
             inflight[fut.key] = fut
             ac.add(fut)
@@ -290,7 +319,13 @@ class Campaign:
                 if fut.status == "finished":
                     self._finish(unit, "finished", fut.result(), None, on_unit)
                 elif fut.status == "error":
-                    self._finish(unit, "error", None, _exception(fut), on_unit)
+                    exc = _exception(fut)
+                    key = self._resubmit_key(unit, resubmitted) if self._stale_run(exc) else None
+                    if key is not None and not _stopped(stop):
+                        fut.release()
+                        submit_one(ac, unit, key)
+                        continue
+                    self._finish(unit, "error", None, exc, on_unit)
                 else:  # cancelled: not a failure of the unit; it stays pending for the next run
                     self.result.units_lost += 1
                 fut.release()
@@ -316,9 +351,10 @@ class Campaign:
     async def arun(self, client, *, stop=None, on_unit: Callable | None = None) -> CampaignResult:
         from distributed import as_completed
 
-        info = client.scheduler_info() if not asyncio.iscoroutinefunction(client.scheduler_info) else \
-            await client.scheduler_info()
-        threads = sum(w["nthreads"] for w in info["workers"].values())
+        nthreads = client.nthreads()  # scheduler_info() of an asynchronous client lists no workers
+        if asyncio.iscoroutine(nthreads) or isinstance(nthreads, asyncio.Future):
+            nthreads = await nthreads
+        threads = sum(nthreads.values())
         self._start(threads)
         todo = list(reversed(self.pending))
         window = self._window(threads)
@@ -326,10 +362,12 @@ class Campaign:
         t0 = time.perf_counter()
         ac = as_completed([], with_results=False)
 
-        def submit_one():
-            unit = todo.pop()
-            fut = client.submit(*self._submit_args(unit), key=self.plan.key(unit), retries=self.spec.run.retries,
-                                pure=False)
+        resubmitted: set = set()
+
+        def submit_one(unit=None, key=None):
+            unit = unit or todo.pop()
+            fut = client.submit(*self._submit_args(unit), key=key or self.plan.key(unit),
+                                retries=self.spec.run.retries, pure=False)
             futures[fut.key] = unit
             ac.add(fut)
 
@@ -343,6 +381,11 @@ class Campaign:
                     await asyncio.to_thread(self._finish, unit, "finished", value, None, on_unit)
                 elif fut.status == "error":
                     exc = await fut.exception()
+                    key = self._resubmit_key(unit, resubmitted) if self._stale_run(exc) else None
+                    if key is not None and not _stopped(stop):
+                        fut.release()
+                        submit_one(unit, key)
+                        continue
                     await asyncio.to_thread(self._finish, unit, "error", None, exc, on_unit)
                 else:  # cancelled: stays pending
                     self.result.units_lost += 1
@@ -392,13 +435,36 @@ def make_local_cluster(workers: int | None = None, *, dashboard_address: str | N
             signal.signal(signal.SIGINT, previous)
 
 
-def _connect(scheduler: str, timeout: float = 20.0):
-    from distributed import Client
+def _connect(scheduler: str, timeout: float = 20.0, tls_config: dict[str, Any] | None = None):
+    """A Client of a running scheduler; a ClusterError of one line if it cannot be reached.
 
+    ``tls_config``: dask config keys (dotted, from :func:`sweep.deploy.load_tls_config`) for the client's
+    ``Security``; otherwise the dask config (``DASK_CONFIG``) decides, as for ``dask worker``.
+    """
+    import dask
+    from distributed import Client
+    from distributed.security import Security
+
+    security = None
     try:
-        return Client(scheduler, timeout=timeout)
+        with dask.config.set(tls_config or {}):
+            security = Security()
+        return Client(scheduler, timeout=timeout, security=security)
     except (OSError, TimeoutError) as exc:
-        raise ClusterError(f"could not reach the dask scheduler at {scheduler!r} within {timeout:g} s: {exc}") from None
+        raise ClusterError(f"could not reach the dask scheduler at {scheduler!r} within {timeout:g} s: "
+                           f"{_one_line(exc)}") from None
+    except (TypeError, ValueError) as exc:  # distributed's way of saying "tls:// without certificates"
+        hint = ""
+        if scheduler.startswith("tls://") and not (security and (security.tls_client_cert or security.tls_ca_file)):
+            hint = ("; a tls:// scheduler needs certificates: DASK_CONFIG pointing at a folder like deploy/tls, "
+                    "or --tls-config FILE")
+        raise ClusterError(f"could not connect to the dask scheduler at {scheduler!r}: {_one_line(exc)}{hint}") \
+            from None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return (text[0] if text else type(exc).__name__)[:300]
 
 
 def _resolve(spec_or_path) -> CampaignSpec:
@@ -409,19 +475,34 @@ def _resolve(spec_or_path) -> CampaignSpec:
 
 def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
                  client=None, stop=None, on_unit: Callable | None = None, retry_failed: bool = False,
-                 dashboard_address: str | None = ":8787", say: Callable[[str], None] | None = _say) -> CampaignResult:
+                 dashboard_address: str | None = ":8787", say: Callable[[str], None] | None = _say,
+                 cluster_config: dict[str, Any] | str | os.PathLike | None = None,
+                 tls_config: dict[str, Any] | str | os.PathLike | None = None,
+                 break_lock: bool = False) -> CampaignResult:
     """Create or continue the atlas of a spec and compute every pending unit. Returns the campaign's figures.
 
     ``client``: an existing (synchronous) distributed Client; ``scheduler``: the address of a running
-    scheduler; otherwise an embedded LocalCluster of ``workers`` processes (default: one per core).
+    scheduler (``tls_config``: a dask TLS config file or its dotted keys); ``cluster_config``: a deploy
+    config (:mod:`sweep.deploy`, e.g. ``deploy/slurm/cluster.yaml``) whose cluster is started here and
+    closed at the end; otherwise an embedded LocalCluster of ``workers`` processes (default: one per
+    core). ``break_lock``: replace a lock held by a run on another host (see :class:`sweep.store.StoreLock`).
     Ctrl-C stops cleanly: the units in flight are cancelled, the lock released; resume continues.
     """
-    spec = _resolve(spec_or_path)
-    if workers is not None and scheduler is not None:
-        from sweep.errors import InputError
+    from sweep import deploy
 
-        raise InputError("give either `--workers` (embedded cluster) or `--scheduler` (existing cluster), not both")
-    campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say).prepare()
+    spec = _resolve(spec_or_path)
+    given = [name for name, v in (("--workers", workers), ("--scheduler", scheduler), ("--cluster", cluster_config))
+             if v is not None]
+    if len(given) > 1:
+        raise InputError(f"give only one of `--workers` (embedded cluster), `--scheduler` (existing cluster) or "
+                         f"`--cluster` (a deploy config), not {' and '.join(given)}")
+    if tls_config is not None and scheduler is None:
+        raise InputError("`--tls-config` applies to `--scheduler tls://...` only")
+    if cluster_config is not None and not isinstance(cluster_config, dict):
+        cluster_config = deploy.load_cluster_config(cluster_config)
+    if tls_config is not None and not isinstance(tls_config, dict):
+        tls_config = deploy.load_tls_config(tls_config)
+    campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say, break_lock=break_lock).prepare()
     state = "finished"
     cluster = own_client = None
     try:
@@ -430,7 +511,14 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
             return campaign.result
         if client is None:
             if scheduler is not None:
-                own_client = client = _connect(scheduler)
+                own_client = client = _connect(scheduler, tls_config=tls_config)
+            elif cluster_config is not None:
+                from distributed import Client
+
+                cluster = deploy.start_cluster(cluster_config)
+                campaign.say(f"cluster: {cluster_config['kind']} ({type(cluster).__name__}), scheduler "
+                             f"{cluster.scheduler_address}")
+                own_client = client = Client(cluster)
             else:
                 from distributed import Client
 
@@ -469,16 +557,25 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
                 pass
 
 
-def _check_workers_see_store(client, path: Path) -> None:
-    """Every worker must reach the store at the driver's absolute path (a shared filesystem)."""
-    target = os.path.join(os.path.abspath(path), "zarr.json")
+def _check_workers_see_store(client, path) -> None:
+    """Every worker must reach the store: at the driver's absolute path (a shared filesystem), or its URL."""
+    loc = location(path)
+    target = loc.for_workers()
     try:
-        seen = client.run(os.path.exists, target)
+        if loc.remote:
+            seen = client.run(st_store.reachable, target)
+        else:
+            seen = client.run(os.path.exists, os.path.join(target, "zarr.json"))
     except Exception:  # no workers yet, or they do not answer: the units will tell
         return
     blind = sorted(addr for addr, ok in seen.items() if not ok)
+    if blind and loc.remote:
+        raise ClusterError(f"{len(blind)} of {len(seen)} workers cannot read the store {target!r} (e.g. {blind[0]}); "
+                           f"every worker needs the fsspec package of its protocol (s3fs for s3://) and the "
+                           f"credentials and endpoint in its environment (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, "
+                           f"AWS_ENDPOINT_URL)")
     if blind:
-        raise ClusterError(f"{len(blind)} of {len(seen)} workers cannot see the store at {os.path.abspath(path)!r} "
+        raise ClusterError(f"{len(blind)} of {len(seen)} workers cannot see the store at {target!r} "
                            f"(e.g. {blind[0]}); the store must be on a filesystem shared by the driver and the workers")
 
 
@@ -502,7 +599,7 @@ def _summary(campaign: Campaign) -> None:
 def resume_campaign(store: str | os.PathLike, **kw) -> CampaignResult:
     """Continue an atlas from the spec stored in it."""
     path = st_store.store_path(store)
-    if not Path(path).exists():
+    if not location(path).exists("zarr.json"):
         raise StoreError(f"no atlas at {os.fspath(path)!r}")
     spec = st_store.read_spec(path)
     return run_campaign(spec, **kw)

@@ -11,11 +11,17 @@ Layout and protocol:
   ``status``. ``status`` is the commit marker; its fill value 0 means "not computed". Every chunk is
   stored, also all-NaN ones (``write_empty_chunks=True``), so a missing chunk file means nothing was
   written. The task checks that its region is exactly one chunk before it writes.
-- The store is opened by plain path: zarr's ``LocalStore`` then writes every chunk to a ``*.partial``
+- A local store is opened by plain path: zarr's ``LocalStore`` then writes every chunk to a ``*.partial``
   file and renames it into place, so a killed writer leaves a partial file, never a torn chunk;
-  :func:`remove_partials` removes those when no writer runs (under the lock).
+  :func:`remove_partials` removes those when no writer runs (under the lock). A URL store
+  (``s3://bucket/atlas.zarr``) goes through fsspec (:mod:`sweep.storage`): a PUT is atomic, so there
+  are no partial files there.
 - :class:`StoreLock` (``.sweep-lock.json`` in the store): two runs never write one store. A lock left by
-  a dead process on this host is recognised (pid and process start time) and replaced, with a notice.
+  a dead process on this host is recognised (pid and process start time) and replaced, with a notice;
+  a lock of another host is broken only on request (``break_lock``, ``--break-lock``). On an object
+  store the lock is an object written and read back (no O_EXCL): two runs started within the same
+  second may both believe they hold it; the run id checked before every commit still keeps a unit
+  from being committed by a run that lost the lock.
 - Reopening compares the spec hash and refuses another spec, naming the fields that differ.
 """
 
@@ -25,9 +31,9 @@ import contextlib
 import datetime as _dt
 import json
 import os
-import shutil
 import socket
 import subprocess
+import time
 import uuid
 import warnings
 from dataclasses import dataclass, field
@@ -39,6 +45,7 @@ import numpy as np
 from sweep.errors import StoreError
 from sweep.plan import DIMS, DONE, FAILED, PENDING, Plan, Unit, make_plan, unit_states
 from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
+from sweep.storage import Location, is_url, location
 from workers import status as st
 
 __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
@@ -82,14 +89,14 @@ COORD_ATTRS: dict[str, dict[str, str]] = {
 }
 
 
-def store_path(store: str | os.PathLike) -> Path:
-    """A plain local path (zarr writes atomically only to a plain path, not to a ``file://`` URL)."""
-    s = os.fspath(store)
-    if s.startswith("file://"):
-        s = s[len("file://"):]
-    elif "://" in s:
-        raise StoreError(f"store {s!r}: only local paths are supported (atomic chunk writes need a plain path)")
-    return Path(s)
+def store_path(store: str | os.PathLike) -> Path | str:
+    """A plain local path (zarr writes atomically only to a plain path, so ``file://`` becomes one), or a URL.
+
+    A URL (``s3://bucket/atlas.zarr``) is returned as a string, after checking that fsspec can open it
+    (a one-line StoreError names the missing package, e.g. s3fs).
+    """
+    loc = Location(store)
+    return loc.url if loc.remote else loc.path
 
 
 def _now() -> str:
@@ -164,42 +171,49 @@ def _quiet_zarr():
     return ctx
 
 
-def create_template(spec: CampaignSpec, path: Path, plan: Plan | None = None) -> None:
+def create_template(spec: CampaignSpec, path, plan: Plan | None = None) -> None:
     """Write the template (metadata and coordinates only). The caller holds the store lock."""
     import zarr
 
     plan = plan or make_plan(spec)
     ds = template_dataset(spec, plan)
+    loc = location(path)
     ctx = _quiet_zarr()
     try:
-        ds.to_zarr(os.fspath(path), mode="a", compute=False, zarr_format=3, consolidated=True,
+        ds.to_zarr(loc.zarr_store(), mode="a", compute=False, zarr_format=3, consolidated=True,
                    write_empty_chunks=True)
-        group = zarr.open_group(os.fspath(path), mode="r+")
+        store = loc.zarr_store()
+        group = zarr.open_group(store, mode="r+")
         group.attrs["sweep_template"] = "complete"
-        zarr.consolidate_metadata(os.fspath(path))
+        zarr.consolidate_metadata(store)
     finally:
         ctx.__exit__(None, None, None)
 
 
-def read_attrs(path: Path) -> dict[str, Any]:
+def read_attrs(path) -> dict[str, Any]:
     import zarr
 
+    loc = location(path)
     try:
-        group = zarr.open_group(os.fspath(path), mode="r")
+        group = zarr.open_group(loc.zarr_store(read_only=True), mode="r")
     except (FileNotFoundError, zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError) as exc:
-        raise StoreError(f"{os.fspath(path)!r} is not a sweep atlas (no zarr group there: {exc})") from None
+        raise StoreError(f"{loc.url!r} is not a sweep atlas (no zarr group there: {exc})") from None
     return dict(group.attrs)
 
 
-def read_spec(path: Path) -> CampaignSpec:
+def read_spec(path) -> CampaignSpec:
     """The spec stored in an atlas (its ``run.store`` replaced by ``path``)."""
     attrs = read_attrs(path)
     if "sweep_spec" not in attrs:
-        raise StoreError(f"{os.fspath(path)!r} is not a sweep atlas (no `sweep_spec` attribute)")
-    return parse_spec(json.loads(attrs["sweep_spec"])).with_store(os.fspath(path))
+        raise StoreError(f"{_name(path)!r} is not a sweep atlas (no `sweep_spec` attribute)")
+    return parse_spec(json.loads(attrs["sweep_spec"])).with_store(_name(path))
 
 
-def check_spec(path: Path, spec: CampaignSpec) -> None:
+def _name(path) -> str:
+    return path.url if isinstance(path, Location) else os.fspath(path)
+
+
+def check_spec(path, spec: CampaignSpec) -> None:
     """Refuse to continue a store made by another spec, naming what differs."""
     attrs = read_attrs(path)
     stored_hash = attrs.get("sweep_spec_hash")
@@ -211,56 +225,57 @@ def check_spec(path: Path, spec: CampaignSpec) -> None:
              if d.split(":")[0] not in ("run.store", "run.retries", "run.max_points", "run.window")]
     what = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "") if diffs else \
         f"hash {stored_hash} != {spec_hash(spec)}"
-    raise StoreError(f"{os.fspath(path)!r} holds an atlas of another spec ({what}); use another `run.store` "
-                     f"or continue it with `sweep resume {os.fspath(path)}`")
+    raise StoreError(f"{_name(path)!r} holds an atlas of another spec ({what}); use another `run.store` "
+                     f"or continue it with `sweep resume {_name(path)}`")
 
 
-def _template_complete(path: Path) -> bool:
+def _template_complete(path) -> bool:
     try:
         return read_attrs(path).get("sweep_template") == "complete"
     except StoreError:
         return False
 
 
-def create_or_open(spec: CampaignSpec, path: Path, plan: Plan | None = None) -> bool:
+def create_or_open(spec: CampaignSpec, path, plan: Plan | None = None) -> bool:
     """Create the template or check an existing store against ``spec``. Returns True if created.
 
     The caller holds the lock (so no writer runs): an interrupted template is removed and rewritten.
     """
     plan = plan or make_plan(spec)
-    if _template_complete(path):
-        check_spec(path, spec)
+    loc = location(path)
+    if _template_complete(loc):
+        check_spec(loc, spec)
         return False
     ours = {LOCK_NAME, PROGRESS_NAME}
-    if (path / "zarr.json").exists():
+    if loc.exists("zarr.json"):
         try:
-            attrs = read_attrs(path)
+            attrs = read_attrs(loc)
         except StoreError:
             attrs = {}
         if "sweep_spec_hash" not in attrs:
-            raise StoreError(f"{os.fspath(path)!r} is a zarr store but not a sweep atlas (or its template was cut "
+            raise StoreError(f"{loc.url!r} is a zarr store but not a sweep atlas (or its template was cut "
                              f"short before any attribute was written); choose another `run.store` or delete it")
-        check_spec(path, spec)
+        check_spec(loc, spec)
         # an interrupted template of this spec: nothing was computed into it yet (units start after it)
-        for entry in path.iterdir():
-            if entry.name in ours:
-                continue
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
-    elif any(entry.name not in ours for entry in path.iterdir()):
-        raise StoreError(f"{os.fspath(path)!r} exists and is not a sweep atlas; choose another `run.store`")
-    create_template(spec, path, plan)
+        for name in loc.entries():
+            if name not in ours:
+                loc.remove_entry(name)
+    elif any(name not in ours for name in loc.entries()):
+        raise StoreError(f"{loc.url!r} exists and is not a sweep atlas; choose another `run.store`")
+    create_template(spec, loc, plan)
     return True
 
 
-def mark_updated(path: Path) -> None:
+def mark_updated(path) -> None:
     """Set the ``updated`` attribute (driver only, under the lock) and re-consolidate the metadata."""
     import zarr
 
+    store = location(path).zarr_store()
     ctx = _quiet_zarr()
     try:
-        group = zarr.open_group(os.fspath(path), mode="r+")
+        group = zarr.open_group(store, mode="r+")
         group.attrs["updated"] = _now()
-        zarr.consolidate_metadata(os.fspath(path))
+        zarr.consolidate_metadata(store)
     finally:
         ctx.__exit__(None, None, None)
 
@@ -278,56 +293,80 @@ def _process_start(pid: int) -> float | None:
         return None
 
 
+class StaleRunError(StoreError):
+    """A task of a run that no longer holds the store lock: it did not commit (the unit stays pending)."""
+
+
 @dataclass
 class StoreLock:
-    """An exclusive lock on a store: ``.sweep-lock.json`` created with O_EXCL.
+    """An exclusive lock on a store: ``.sweep-lock.json``, created with O_EXCL on a local store.
 
     Holds the pid, the process start time, the host and a run id. The run id is what the tasks check
     before they commit a unit, so that a task left over from a dead or stopped run never commits into
-    the store once another run holds it.
+    the store once another run holds it. On an object store there is no exclusive create: the lock
+    object is written only when none is there, then read back to check that this run's id is in it.
+    ``break_lock``: replace a lock whose owner cannot be checked from here (another host), with a notice.
     """
 
-    path: Path
+    path: Any
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     notice: str = ""  # set when a stale lock was replaced
     held: bool = False
+    break_lock: bool = False
+
+    def __post_init__(self) -> None:
+        self.loc = location(self.path)
 
     @property
-    def file(self) -> Path:
-        return self.path / LOCK_NAME
+    def file(self) -> Path | str:
+        return self.loc.ref(LOCK_NAME)
 
     def _info(self) -> dict[str, Any]:
         pid = os.getpid()
         return {"pid": pid, "host": socket.gethostname(), "process_start": _process_start(pid),
-                "run_id": self.run_id, "since": _now()}
+                "run_id": self.run_id, "since": _now(), "time": time.time()}
 
-    def acquire(self) -> StoreLock:
-        self.path.mkdir(parents=True, exist_ok=True)
-        for _ in range(3):
+    def _create(self) -> bool:
+        """Create the lock if there is none; False if one is there."""
+        if not self.loc.remote:
             try:
-                fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+                fd = os.open(self.loc.path / LOCK_NAME, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                info = read_lock(self.path)
-                reason = stale_reason(info)
-                if reason is None:
-                    raise StoreError(_locked_message(self.path, info)) from None
-                self.notice = (f"note: replaced a stale lock on {os.fspath(self.path)!r}: {reason}; "
-                               f"its uncommitted units will be recomputed")
-                with contextlib.suppress(FileNotFoundError):
-                    self.file.unlink()
-                continue
+                return False
             with os.fdopen(fd, "w") as f:
                 json.dump(self._info(), f)
-            self.held = True
-            return self
-        raise StoreError(f"could not lock {os.fspath(self.path)!r}: another process keeps taking the lock")
+            return True
+        if self.loc.exists(LOCK_NAME):
+            return False
+        self.loc.write_text(LOCK_NAME, json.dumps(self._info()))
+        time.sleep(0.2)  # let a concurrent writer's PUT land, then check whose lock it is
+        return read_lock(self.loc).get("run_id") == self.run_id or self._lost()
+
+    def _lost(self) -> bool:
+        raise StoreError(f"could not lock {self.loc.url!r}: another run took the lock at the same moment")
+
+    def acquire(self) -> StoreLock:
+        self.loc.mkdir()
+        for _ in range(3):
+            if self._create():
+                self.held = True
+                return self
+            info = read_lock(self.loc)
+            reason = stale_reason(info)
+            if reason is None and self.break_lock and info.get("host") != socket.gethostname():
+                reason = f"broken on request (`--break-lock`): {_holder(info)}"
+            if reason is None:
+                raise StoreError(_locked_message(self.loc, info))
+            self.notice = (f"note: replaced a stale lock on {self.loc.url!r}: {reason}; "
+                           f"its uncommitted units will be recomputed")
+            self.loc.delete(LOCK_NAME)
+        raise StoreError(f"could not lock {self.loc.url!r}: another process keeps taking the lock")
 
     def release(self) -> None:
         if self.held:
-            info = read_lock(self.path)
+            info = read_lock(self.loc)
             if info.get("run_id") == self.run_id:
-                with contextlib.suppress(FileNotFoundError):
-                    self.file.unlink()
+                self.loc.delete(LOCK_NAME)
             self.held = False
 
     def __enter__(self) -> StoreLock:
@@ -337,12 +376,12 @@ class StoreLock:
         self.release()
 
 
-def read_lock(path: Path) -> dict[str, Any]:
+def read_lock(path) -> dict[str, Any]:
     try:
-        return json.loads((path / LOCK_NAME).read_text() or "{}")
+        return json.loads(location(path).read_text(LOCK_NAME) or "{}")
     except FileNotFoundError:
         return {}
-    except (json.JSONDecodeError, OSError):
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
         return {"corrupt": True}
 
 
@@ -362,27 +401,38 @@ def stale_reason(info: dict[str, Any]) -> str | None:
     return None
 
 
-def _locked_message(path: Path, info: dict[str, Any]) -> str:
-    where = f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
+def _holder(info: dict[str, Any]) -> str:
+    return f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
+
+
+def _locked_message(path, info: dict[str, Any]) -> str:
+    loc = location(path)
     hint = ""
     if info.get("host") != socket.gethostname():
-        hint = f"; if no run is active there, delete {os.fspath(path / LOCK_NAME)!r}"
-    return (f"{os.fspath(path)!r} is being written by another run ({where}); two runs never write one store"
-            f" (see its progress with `sweep status {os.fspath(path)}`){hint}")
+        hint = ("; its owner runs on another host and cannot be checked from here: if no run is active there, "
+                "run again with `--break-lock`")
+    return (f"{loc.url!r} is being written by another run ({_holder(info)}); two runs never write one store"
+            f" (see its progress with `sweep status {loc.url}`){hint}")
 
 
-def lock_owner(path: Path) -> str | None:
+def lock_owner(path) -> str | None:
     """A description of a live lock holder, or None."""
     info = read_lock(path)
     if not info or stale_reason(info) is not None:
         return None
-    return f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
+    return _holder(info)
 
 
-def remove_partials(path: Path) -> int:
-    """Delete ``*.partial`` files left by killed writers (call only under the lock, with no writer running)."""
+def remove_partials(path) -> int:
+    """Delete ``*.partial`` files left by killed writers (call only under the lock, with no writer running).
+
+    An object store has none (a PUT is atomic).
+    """
+    loc = location(path)
+    if loc.remote:
+        return 0
     n = 0
-    for p in path.rglob("*.partial"):
+    for p in loc.path.rglob("*.partial"):
         with contextlib.suppress(FileNotFoundError):
             p.unlink()
             n += 1
@@ -390,17 +440,15 @@ def remove_partials(path: Path) -> int:
 
 
 # ---------------------------------------------------------------- progress (for `sweep status`)
-def read_progress(path: Path) -> dict[str, Any]:
+def read_progress(path) -> dict[str, Any]:
     try:
-        return json.loads((path / PROGRESS_NAME).read_text())
+        return json.loads(location(path).read_text(PROGRESS_NAME))
     except (FileNotFoundError, json.JSONDecodeError):
         return {"runs": []}
 
 
-def write_progress(path: Path, progress: dict[str, Any]) -> None:
-    tmp = path / f"{PROGRESS_NAME}.{uuid.uuid4().hex}.tmp"
-    tmp.write_text(json.dumps(progress))
-    os.replace(tmp, path / PROGRESS_NAME)
+def write_progress(path, progress: dict[str, Any]) -> None:
+    location(path).write_text(PROGRESS_NAME, json.dumps(progress))
 
 
 # ---------------------------------------------------------------- the resume scan
@@ -414,21 +462,28 @@ class ScanResult:
         return int((self.states == state).sum())
 
 
-def _status_array(path: Path):
+def _open_array(path, name: str, mode: str = "r"):
     import zarr
 
-    return zarr.open_array(os.fspath(path), path="status", mode="r")
+    loc = location(path)
+    return zarr.open_array(loc.zarr_store(read_only=mode == "r"), path=name, mode=mode)
 
 
-def chunk_file(path: Path, variable: str, unit: Unit) -> Path:
-    import zarr
-
-    arr = zarr.open_array(os.fspath(path), path=variable, mode="r")
-    key = arr.metadata.encode_chunk_key((*unit.index, 0))
-    return path / variable / key
+def _status_array(path):
+    return _open_array(path, "status")
 
 
-def scan(plan: Plan, path: Path) -> ScanResult:
+def _chunk_key(arr, variable: str, unit: Unit) -> str:
+    return f"{variable}/{arr.metadata.encode_chunk_key((*unit.index, 0))}"
+
+
+def chunk_file(path, variable: str, unit: Unit) -> Path | str:
+    """The file (local: a Path) or object (a URL) of a unit's chunk of ``variable``."""
+    loc = location(path)
+    return loc.ref(_chunk_key(_open_array(loc, variable), variable, unit))
+
+
+def scan(plan: Plan, path) -> ScanResult:
     """Read the status chunks and classify every unit. Undecodable (torn) status chunks count as pending.
 
     Only the chunk files that exist are read (concurrently); a missing one is a pending unit.
@@ -437,17 +492,12 @@ def scan(plan: Plan, path: Path) -> ScanResult:
 
     from zarr.core.sync import sync
 
-    arr = _status_array(path)
+    loc = location(path)
+    arr = _status_array(loc)
     if tuple(arr.shape) != plan.shape or tuple(arr.chunks) != plan.chunks:
-        raise StoreError(f"{os.fspath(path)!r}: `status` has shape {arr.shape} and chunks {arr.chunks}, the spec "
+        raise StoreError(f"{loc.url!r}: `status` has shape {arr.shape} and chunks {arr.chunks}, the spec "
                          f"needs {plan.shape} and {plan.chunks}")
-    root = path / "status"
-    present = set()
-    for dirpath, _, files in os.walk(root):
-        rel = os.path.relpath(dirpath, root)
-        for f in files:
-            if not f.endswith(".partial") and f != "zarr.json":
-                present.add(f if rel == "." else f"{rel}/{f}".replace(os.sep, "/"))
+    present = loc.files("status") - {"zarr.json"}
     encode = arr.metadata.encode_chunk_key
     units = [u for u in plan.units() if encode((*u.index, 0)) in present] if present else []
     status = np.zeros(plan.shape, dtype=np.int8)
@@ -477,28 +527,27 @@ def scan(plan: Plan, path: Path) -> ScanResult:
     return ScanResult(unit_states(plan, status), torn, status)
 
 
-def uncommit(path: Path, unit: Unit) -> None:
+def uncommit(path, unit: Unit) -> None:
     """Delete a unit's status chunk: the unit becomes pending (its data chunks are rewritten by the rerun)."""
-    with contextlib.suppress(FileNotFoundError):
-        chunk_file(path, "status", unit).unlink()
+    loc = location(path)
+    loc.delete(_chunk_key(_status_array(loc), "status", unit))
 
 
-def verify(plan: Plan, path: Path) -> list[tuple[Unit, str]]:
+def verify(plan: Plan, path) -> list[tuple[Unit, str]]:
     """Check every committed unit: each variable's chunk exists and decodes, status is all set, NaN where not ok.
 
     Returns (unit, problem) pairs; an empty list means the store is sound.
     """
-    import zarr
-
-    result = scan(plan, path)
+    loc = location(path)
+    result = scan(plan, loc)
     problems: list[tuple[Unit, str]] = [(u, "status chunk does not decode (torn)") for u in result.torn]
-    arrays = {name: zarr.open_array(os.fspath(path), path=name, mode="r") for name in _variables()}
+    arrays = {name: _open_array(loc, name) for name in _variables()}
+    present = {name: loc.files(name) for name in arrays}
     for index in zip(*np.nonzero(result.states != PENDING)):
         unit = plan.unit(index)
         status = result.status[unit.selection]
         for name, arr in arrays.items():
-            f = path / name / arr.metadata.encode_chunk_key((*unit.index, 0))
-            if not f.exists():
+            if arr.metadata.encode_chunk_key((*unit.index, 0)) not in present[name]:
                 problems.append((unit, f"`{name}` chunk is missing"))
                 continue
             try:
@@ -509,6 +558,14 @@ def verify(plan: Plan, path: Path) -> list[tuple[Unit, str]]:
             if values.dtype.kind == "f" and not np.all(np.isnan(values[status != st.OK])):
                 problems.append((unit, f"`{name}` is not NaN where status is not ok"))
     return problems
+
+
+def reachable(store: str) -> bool:
+    """True if this process (a worker) can read the atlas's root metadata (run with ``client.run``)."""
+    try:
+        return location(store).exists("zarr.json")
+    except Exception:
+        return False
 
 
 # ---------------------------------------------------------------- region writes (on the workers)
@@ -524,12 +581,12 @@ def _check_region(arr, unit: Unit) -> None:
         raise StoreError(f"unit {unit.name}: the store chunks omega by {chunks[4]}, a unit writes all {shape[4]}")
 
 
-def _check_lock(path: Path, run_id: str | None, unit: Unit) -> None:
+def _check_lock(path, run_id: str | None, unit: Unit) -> None:
     if run_id is None:
         return
     if read_lock(path).get("run_id") != run_id:
-        raise StoreError(f"unit {unit.name}: the run that submitted it no longer holds the lock on "
-                         f"{os.fspath(path)!r}; not committing")
+        raise StaleRunError(f"unit {unit.name}: the run that submitted it no longer holds the lock on "
+                            f"{_name(path)!r}; not committing")
 
 
 def _region_dataset(unit: Unit, arrays: dict[str, np.ndarray], names: list[str]):
@@ -540,10 +597,10 @@ def _region_dataset(unit: Unit, arrays: dict[str, np.ndarray], names: list[str])
                        for name in names})
 
 
-def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray], run_id: str | None = None) -> None:
+def write_unit(path, unit: Unit, arrays: dict[str, np.ndarray], run_id: str | None = None) -> None:
     """Write one unit's arrays (each (n_c1, n_omega)) into its region: data first, then the status commit."""
-    path = store_path(path)
-    arr = _status_array(path)
+    loc = location(path)
+    arr = _status_array(loc)
     _check_region(arr, unit)
     expected = (unit.c1_stop - unit.c1_start, arr.shape[4])
     variables = _variables()
@@ -553,7 +610,7 @@ def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray
     if (np.asarray(arrays["status"]) == st.NOT_COMPUTED).any():  # would never count as committed
         raise StoreError(f"unit {unit.name}: the computed status holds the fill value {st.NOT_COMPUTED} "
                          f"(not computed) at some points; not committing")
-    _check_lock(path, run_id, unit)
+    _check_lock(loc, run_id, unit)
     # consolidated=True: read the metadata from the root, never list the store (r+ never re-consolidates).
     # All-NaN chunks must be stored: zarr's `array.write_empty_chunks` is set for the whole (worker) process,
     # not in a context (a context would be restored under a concurrent task in another thread), and not
@@ -563,9 +620,10 @@ def write_unit(path: str | os.PathLike, unit: Unit, arrays: dict[str, np.ndarray
     if not zarr.config.get("array.write_empty_chunks"):
         zarr.config.set({"array.write_empty_chunks": True})
     kw = {"region": unit.region, "mode": "r+", "consolidated": True, "zarr_format": 3}
-    _region_dataset(unit, arrays, [name for name in variables if name != "status"]).to_zarr(os.fspath(path), **kw)
-    _check_lock(path, run_id, unit)
-    _region_dataset(unit, arrays, ["status"]).to_zarr(os.fspath(path), **kw)
+    store = loc.zarr_store()
+    _region_dataset(unit, arrays, [name for name in variables if name != "status"]).to_zarr(store, **kw)
+    _check_lock(loc, run_id, unit)
+    _region_dataset(unit, arrays, ["status"]).to_zarr(store, **kw)
 
 
 def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -577,11 +635,19 @@ def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
     return out
 
 
-def write_failed(path: str | os.PathLike, unit: Unit, run_id: str | None = None) -> None:
+def write_failed(path, unit: Unit, run_id: str | None = None) -> None:
     """Commit a unit as failed (the driver does this when its task raised or kept killing workers)."""
-    path = store_path(path)
-    n_omega = _status_array(path).shape[4]
-    write_unit(path, unit, failed_arrays((unit.c1_stop - unit.c1_start, n_omega)), run_id)
+    loc = location(path)
+    n_omega = _status_array(loc).shape[4]
+    write_unit(loc, unit, failed_arrays((unit.c1_stop - unit.c1_start, n_omega)), run_id)
 
 
-__all__ += ["lock_owner", "read_lock", "stale_reason", "chunk_file", "failed_arrays", "PENDING", "DONE", "FAILED"]
+def open_dataset(store):
+    """The atlas as a lazy xarray Dataset (a local path or a URL)."""
+    import xarray as xr
+
+    return xr.open_zarr(location(store).zarr_store(read_only=True), consolidated=True)
+
+
+__all__ += ["lock_owner", "read_lock", "stale_reason", "chunk_file", "failed_arrays", "PENDING", "DONE", "FAILED",
+            "StaleRunError", "reachable", "open_dataset", "is_url"]

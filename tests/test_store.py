@@ -167,8 +167,8 @@ def test_partial_files_are_removed_and_torn_status_chunks_are_found(template):
 
 def test_file_url_is_opened_as_a_plain_path(tmp_path):
     assert st_store.store_path(f"file://{tmp_path}/a.zarr") == tmp_path / "a.zarr"
-    with pytest.raises(StoreError, match="local paths"):
-        st_store.store_path("s3://bucket/a.zarr")
+    # any other URL stays a URL (opened through fsspec: tests/test_campaign_s3.py)
+    assert st_store.store_path("memory://bucket/a.zarr/") == "memory://bucket/a.zarr"
 
 
 def test_xarray_opens_the_atlas_without_this_package(template):
