@@ -348,7 +348,19 @@ class StoreLock:
     def acquire(self) -> StoreLock:
         self.loc.mkdir()
         for _ in range(3):
-            if self._create():
+            try:
+                created = self._create()
+            except StoreError:
+                raise
+            except Exception as exc:
+                if not self.loc.remote:
+                    raise
+                # no bucket, no credentials, no endpoint: one line, not a botocore traceback
+                text = str(exc).strip().splitlines()
+                raise StoreError(f"cannot write the lock object of {self.loc.url!r}: {type(exc).__name__}: "
+                                 f"{text[0] if text else ''} (does the bucket exist; are AWS_ACCESS_KEY_ID, "
+                                 f"AWS_SECRET_ACCESS_KEY and AWS_ENDPOINT_URL set?)") from None
+            if created:
                 self.held = True
                 return self
             info = read_lock(self.loc)
