@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, solve_banded
+from scipy.linalg import get_lapack_funcs
 
 from workers.lattice import Lattice, linearization_banded, linearization_dense
 
@@ -57,23 +57,27 @@ def _localization(mode: np.ndarray, quarter: int) -> float:
     return float(w[:quarter].sum() / tot) if tot > 0 else float("nan")
 
 
+_ZGBTRF, _ZGBTRS = get_lapack_funcs(("gbtrf", "gbtrs"), dtype=np.complex128)
+
+
 def _inverse_iteration(ab: np.ndarray, bands: tuple[int, int], shift: complex, n: int, iters: int = 3) -> np.ndarray:
-    """Eigenvector of the banded matrix for the eigenvalue nearest ``shift``."""
+    """Eigenvector of the banded matrix for the eigenvalue nearest ``shift``: one banded LU, ``iters`` solves."""
     lower, upper = bands
-    a = ab.astype(complex)
-    a[upper] -= shift * (1 + 1e-11) + 1e-13  # keep the shifted matrix just off singular
-    rng = np.random.default_rng(12345)
-    v = rng.standard_normal(n) + 1j * rng.standard_normal(n)
+    a = np.zeros((2 * lower + upper + 1, n), dtype=complex)
+    a[lower:] = ab
+    a[lower + upper] -= shift * (1 + 1e-11) + 1e-13  # keep the shifted matrix just off singular
+    lu, piv, info = _ZGBTRF(a, lower, upper, overwrite_ab=1)
+    if info != 0:
+        return np.full(n, np.nan, dtype=complex)
+    k = np.arange(n)
+    v = (np.cos(0.7 * k + 0.3) + 1j * np.sin(1.3 * k + 0.1)).reshape(n, 1)  # a generic start vector
     for _ in range(iters):
-        try:
-            v = solve_banded(bands, a, v, check_finite=False)
-        except (LinAlgError, ValueError):
-            break
+        v, info = _ZGBTRS(lu, lower, upper, v, piv, overwrite_b=1)
         nv = np.linalg.norm(v)
-        if not np.isfinite(nv) or nv == 0:
+        if info != 0 or not np.isfinite(nv) or nv == 0:
             return np.full(n, np.nan, dtype=complex)
-        v = v / nv
-    return v
+        v /= nv
+    return v[:, 0]
 
 
 def _pentadiagonal_banded(m: np.ndarray) -> np.ndarray:
