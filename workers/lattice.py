@@ -37,6 +37,7 @@ __all__ = [
     "phase_locked_residual",
     "phase_locked_jacobian_banded",
     "banded_to_dense",
+    "dense_to_banded",
 ]
 
 BOUNDARIES = ("paper", "open")
@@ -131,6 +132,19 @@ def banded_to_dense(ab: np.ndarray, lower: int, upper: int) -> np.ndarray:
     return a
 
 
+def dense_to_banded(a: np.ndarray, lower: int, upper: int) -> np.ndarray:
+    """LAPACK banded storage ``ab[upper + i - j, j] = A[i, j]`` of the band of a dense matrix."""
+    n = a.shape[0]
+    ab = np.zeros((lower + upper + 1, n), dtype=a.dtype)
+    for k in range(-lower, upper + 1):
+        d = np.diagonal(a, k)
+        if k >= 0:
+            ab[upper - k, k:] = d
+        else:
+            ab[upper - k, : n + k] = d
+    return ab
+
+
 def general_jacobian_dense(x: np.ndarray, lat: Lattice, omega: float, gamma: float, h: float) -> np.ndarray:
     return banded_to_dense(general_jacobian_banded(x, lat, omega, gamma, h), 2, 2)
 
@@ -150,16 +164,7 @@ def linearization_dense(x: np.ndarray, lat: Lattice, omega: float, gamma: float,
 
 def linearization_banded(x: np.ndarray, lat: Lattice, omega: float, gamma: float, h: float) -> np.ndarray:
     """L in banded storage with 3 sub- and 3 super-diagonals (the row swap widens the band by one)."""
-    lin = linearization_dense(x, lat, omega, gamma, h)
-    n = lin.shape[0]
-    ab = np.zeros((7, n))
-    for k in range(-3, 4):
-        d = np.diagonal(lin, k)
-        if k >= 0:
-            ab[3 - k, k:] = d
-        else:
-            ab[3 - k, : n + k] = d
-    return ab
+    return dense_to_banded(linearization_dense(x, lat, omega, gamma, h), 3, 3)
 
 
 # --------------------------------------------------------------------------- phase-locked path

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
-from workers.lattice import Lattice, linearization_banded, linearization_dense
+from workers.lattice import Lattice, dense_to_banded, linearization_banded, linearization_dense
 
 __all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_index", "TIE"]
 
@@ -80,18 +80,6 @@ def _inverse_iteration(ab: np.ndarray, bands: tuple[int, int], shift: complex, n
     return v[:, 0]
 
 
-def _pentadiagonal_banded(m: np.ndarray) -> np.ndarray:
-    n = m.shape[0]
-    ab = np.zeros((5, n), dtype=m.dtype)
-    for k in range(-2, 3):
-        d = np.diagonal(m, k)
-        if k >= 0:
-            ab[2 - k, k:] = d
-        else:
-            ab[2 - k, : n + k] = d
-    return ab
-
-
 def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, gamma: float, branch: int,
                           with_mode: bool = True) -> Spectrum:
     k = lat.k_dense()
@@ -113,7 +101,7 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     mode = None
     mloc = float("nan")
     if with_mode:
-        y = _inverse_iteration(_pentadiagonal_banded(ba), (2, 2), sigma[j], lat.sites)
+        y = _inverse_iteration(dense_to_banded(ba, 2, 2), (2, 2), sigma[j], lat.sites)
         if abs(leading) > 1e-8:
             x = (a @ y) / leading
         else:
