@@ -96,6 +96,7 @@ class Location:
     def exists(self, rel: str = "") -> bool:
         if not self.remote:
             return (self.path / rel).exists() if rel else self.path.exists()
+        self.fs.invalidate_cache(self._key(rel))  # listings are cached per filesystem instance (shared)
         if not rel:
             return bool(self.fs.exists(self.root))
         return bool(self.fs.isfile(self._key(rel)))

@@ -417,12 +417,22 @@ def _holder(info: dict[str, Any]) -> str:
     return f"process {info.get('pid')} on host {info.get('host')} since {info.get('since')}"
 
 
+def _ago(seconds: float) -> str:
+    seconds = max(seconds, 0)
+    return f"{seconds:.0f} s" if seconds < 120 else (f"{seconds / 60:.0f} min" if seconds < 7200 else
+                                                     f"{seconds / 3600:.1f} h")
+
+
 def _locked_message(path, info: dict[str, Any]) -> str:
     loc = location(path)
     hint = ""
     if info.get("host") != socket.gethostname():
-        hint = ("; its owner runs on another host and cannot be checked from here: if no run is active there, "
-                "run again with `--break-lock`")
+        runs = read_progress(loc).get("runs") or [{}]
+        last = runs[-1].get("updated") if runs[-1].get("run_id") == info.get("run_id") else None
+        seen = f"its last progress was {_ago(time.time() - last)} ago; " if last else ""
+        hint = (f"; its owner runs on another host and cannot be checked from here ({seen}a run on a node that "
+                f"was lost or a batch job that ended leaves such a lock): if no run is active there, run again "
+                f"with `--break-lock`")
     return (f"{loc.url!r} is being written by another run ({_holder(info)}); two runs never write one store"
             f" (see its progress with `sweep status {loc.url}`){hint}")
 

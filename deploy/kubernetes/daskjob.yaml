@@ -11,12 +11,15 @@ spec:
         - name: job
           image: "sweep:0.1.0"
           workingDir: /atlas
-          # DASK_SCHEDULER_ADDRESS is set by the operator for the job pod
+          # DASK_SCHEDULER_ADDRESS is set by the operator for the job pod. One DaskJob of this name runs at a
+          # time, so a lock left by its earlier pod (evicted: another host name) is replaced (--break-lock).
+          # With an object store (store = "s3://..." in the spec) `sweep run` continues the atlas as well.
           command: ["sh", "-c"]
           args:
             - >-
-              if [ -d /atlas/atlas.zarr ]; then sweep resume /atlas/atlas.zarr --scheduler "$DASK_SCHEDULER_ADDRESS";
-              else sweep run /spec/spec.toml --scheduler "$DASK_SCHEDULER_ADDRESS"; fi
+              if [ -d /atlas/atlas.zarr ]; then
+              sweep resume /atlas/atlas.zarr --scheduler "$DASK_SCHEDULER_ADDRESS" --break-lock --no-progress;
+              else sweep run /spec/spec.toml --scheduler "$DASK_SCHEDULER_ADDRESS" --break-lock --no-progress; fi
           envFrom:
             - secretRef: {name: sweep-object-store, optional: true}
           volumeMounts:

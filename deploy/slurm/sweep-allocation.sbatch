@@ -6,6 +6,7 @@
 #SBATCH --time=12:00:00
 #SBATCH --output=sweep-%j.out
 # Usage: sbatch [--nodes N --time HH:MM:SS] sweep-allocation.sbatch SPEC [STORE-TO-RESUME]
+# SPEC's store may be a shared-file-system path or an object store URL (s3://...; AWS_* in the environment).
 set -euo pipefail
 SPEC=${1:?usage: sbatch sweep-allocation.sbatch SPEC}
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
@@ -20,8 +21,11 @@ srun --ntasks="$SLURM_NTASKS" --cpus-per-task=1 \
     dask worker --scheduler-file "$SCHEDFILE" --nthreads 1 --memory-limit 0 \
         --lifetime "$LIFETIME" --lifetime-stagger 2m &
 ADDRESS=$(python -c "import json,sys; print(json.load(open(sys.argv[1]))['address'])" "$SCHEDFILE")
+# A resubmitted allocation runs on other nodes: the lock left by the ended job names another host and is
+# refused unless SWEEP_BREAK_LOCK=1 (sbatch --export=ALL,SWEEP_BREAK_LOCK=1 ...) says that job is over.
+BREAK=${SWEEP_BREAK_LOCK:+--break-lock}
 if [ -n "${2:-}" ]; then
-    sweep resume "$2" --scheduler "$ADDRESS"
+    sweep resume "$2" --scheduler "$ADDRESS" $BREAK
 else
-    sweep run "$SPEC" --scheduler "$ADDRESS"
+    sweep run "$SPEC" --scheduler "$ADDRESS" $BREAK
 fi
