@@ -20,19 +20,24 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 def run(spec_or_path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
-        client=None) -> str:
-    """Create or continue the atlas of a spec (a TOML/JSON path, a dict or a spec model); returns the store path."""
+        client=None, cluster=None) -> str:
+    """Create or continue the atlas of a spec (a TOML/JSON path, a dict or a spec model); returns the store path.
+
+    ``cluster``: a deploy config file (or its dict), started and closed here, as ``sweep run --cluster``.
+    """
     from sweep.runner import run_campaign
 
-    return run_campaign(spec_or_path, workers=workers, scheduler=scheduler, progress=progress, client=client).store
+    return run_campaign(spec_or_path, workers=workers, scheduler=scheduler, progress=progress, client=client,
+                        cluster_config=cluster).store
 
 
 def resume(store, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
-           client=None) -> str:
+           client=None, cluster=None) -> str:
     """Continue an atlas from the spec stored in it; returns the store path."""
     from sweep.runner import resume_campaign
 
-    return resume_campaign(store, workers=workers, scheduler=scheduler, progress=progress, client=client).store
+    return resume_campaign(store, workers=workers, scheduler=scheduler, progress=progress, client=client,
+                           cluster_config=cluster).store
 
 
 def open_atlas(store) -> xarray.Dataset:

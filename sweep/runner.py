@@ -18,6 +18,7 @@ on; ``sweep resume --retry-failed`` tries them again.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import sys
 import time
@@ -502,17 +503,24 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
         cluster_config = deploy.load_cluster_config(cluster_config)
     if tls_config is not None and not isinstance(tls_config, dict):
         tls_config = deploy.load_tls_config(tls_config)
-    campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say, break_lock=break_lock).prepare()
-    state = "finished"
     cluster = own_client = None
+    if client is None and scheduler is not None:  # a scheduler that refuses us: fail before the store is touched
+        own_client = client = _connect(scheduler, tls_config=tls_config)
+    try:
+        campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say,
+                            break_lock=break_lock).prepare()
+    except BaseException:
+        if own_client is not None:
+            with contextlib.suppress(Exception):
+                own_client.close(timeout=10)
+        raise
+    state = "finished"
     try:
         if not campaign.pending:
             campaign.say("nothing to compute: the atlas is complete")
             return campaign.result
         if client is None:
-            if scheduler is not None:
-                own_client = client = _connect(scheduler, tls_config=tls_config)
-            elif cluster_config is not None:
+            if cluster_config is not None:
                 from distributed import Client
 
                 cluster = deploy.start_cluster(cluster_config)
@@ -529,7 +537,8 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
         campaign.say(f"dashboard: {'off' if off else _dashboard(client)}")
         result = campaign.run(client, stop=stop, on_unit=on_unit)
         if result.units_lost:
-            campaign.say(f"{result.units_lost} unit(s) were cancelled on the cluster and stay pending; "
+            campaign.say(f"{result.units_lost} unit(s) were cancelled on the cluster (or ran for an earlier run) "
+                         f"and stay pending; "
                          f"`sweep resume {os.fspath(campaign.path)}` computes them")
         if result.stopped or result.units_lost:
             state = "stopped"

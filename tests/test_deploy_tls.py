@@ -149,5 +149,14 @@ def test_client_without_certificates_is_refused(tls_cluster):
     spec.write_text(SPEC.format(store=store.as_posix()))
     r = subprocess.run([sys.executable, "-m", "sweep.cli", "run", str(spec), "--scheduler", address, "--no-progress"],
                        env=plain_env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1
+    assert r.returncode == 1, r.stderr
     assert "Traceback" not in r.stderr and "scheduler" in r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and address in errors[0] and "needs certificates" in errors[0], r.stderr
+    assert not store.exists()  # refused before the store was touched
+    # the same certificates given to the driver alone, with --tls-config, are let in
+    r = subprocess.run([sys.executable, "-m", "sweep.cli", "run", str(spec), "--scheduler", address, "--no-progress",
+                        "--tls-config", str(tmp / "dask-config" / "dask-tls.yaml")],
+                       env=plain_env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "done: 2 units computed" in r.stderr
