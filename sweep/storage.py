@@ -44,12 +44,13 @@ class Location:
             s = s[len("file://"):]
         self.remote = is_url(s)
         self.path: Path | None = None
+        self.protocol = "file"
         if not self.remote:
             self.path = Path(s)
             self.url = s
             return
         self.url = s.rstrip("/")
-        protocol = self.url.split("://", 1)[0]
+        self.protocol = protocol = self.url.split("://", 1)[0]
         try:
             import fsspec
 
@@ -122,6 +123,36 @@ class Location:
             os.replace(tmp, self.path / rel)
             return
         self.fs.pipe_file(self._key(rel), text.encode())
+
+    def create(self, rel: str, text: str) -> bool:
+        """Write a file only if there is none; False if there is one.
+
+        Local: O_EXCL. S3: a conditional PUT (``If-None-Match: *``; AWS S3, MinIO, Ceph, moto honour it); a
+        server that rejects the condition gets a plain PUT after an existence check (not exclusive then).
+        """
+        if not self.remote:
+            try:
+                fd = os.open(self.path / rel, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            return True
+        if self.exists(rel):
+            return False
+        if self.protocol in ("s3", "s3a"):
+            try:
+                self.fs.pipe_file(self._key(rel), text.encode(), mode="create")
+                return True
+            except FileExistsError:
+                return False
+            except (NotImplementedError, TypeError, ValueError):
+                pass
+            except OSError as exc:
+                if "NotImplemented" not in str(exc) and "not implemented" not in str(exc).lower():
+                    raise
+        self.fs.pipe_file(self._key(rel), text.encode())
+        return True
 
     def delete(self, rel: str) -> None:
         """Remove a file; no error if it is not there."""

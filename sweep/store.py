@@ -19,9 +19,10 @@ Layout and protocol:
 - :class:`StoreLock` (``.sweep-lock.json`` in the store): two runs never write one store. A lock left by
   a dead process on this host is recognised (pid and process start time) and replaced, with a notice;
   a lock of another host is broken only on request (``break_lock``, ``--break-lock``). On an object
-  store the lock is an object written and read back (no O_EXCL): two runs started within the same
-  second may both believe they hold it; the run id checked before every commit still keeps a unit
-  from being committed by a run that lost the lock.
+  store the lock is an object created with a conditional PUT (``If-None-Match: *``) and read back; on a
+  server that ignores the condition, two runs started within the same moment may both believe they hold
+  it; the run id checked before every commit still keeps a unit from being committed by a run that lost
+  the lock.
 - Reopening compares the spec hash and refuses another spec, naming the fields that differ.
 """
 
@@ -303,8 +304,8 @@ class StoreLock:
 
     Holds the pid, the process start time, the host and a run id. The run id is what the tasks check
     before they commit a unit, so that a task left over from a dead or stopped run never commits into
-    the store once another run holds it. On an object store there is no exclusive create: the lock
-    object is written only when none is there, then read back to check that this run's id is in it.
+    the store once another run holds it. On an object store the lock object is created with a
+    conditional PUT, then read back to check that this run's id is in it.
     ``break_lock``: replace a lock whose owner cannot be checked from here (another host), with a notice.
     """
 
@@ -328,22 +329,13 @@ class StoreLock:
 
     def _create(self) -> bool:
         """Create the lock if there is none; False if one is there."""
-        if not self.loc.remote:
-            try:
-                fd = os.open(self.loc.path / LOCK_NAME, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                return False
-            with os.fdopen(fd, "w") as f:
-                json.dump(self._info(), f)
-            return True
-        if self.loc.exists(LOCK_NAME):
+        if not self.loc.create(LOCK_NAME, json.dumps(self._info())):
             return False
-        self.loc.write_text(LOCK_NAME, json.dumps(self._info()))
-        time.sleep(0.2)  # let a concurrent writer's PUT land, then check whose lock it is
-        return read_lock(self.loc).get("run_id") == self.run_id or self._lost()
-
-    def _lost(self) -> bool:
-        raise StoreError(f"could not lock {self.loc.url!r}: another run took the lock at the same moment")
+        if self.loc.remote:  # a server that ignores conditional PUTs: a concurrent writer's PUT lands, then we see it
+            time.sleep(0.2)
+            if read_lock(self.loc).get("run_id") != self.run_id:
+                raise StoreError(f"could not lock {self.loc.url!r}: another run took the lock at the same moment")
+        return True
 
     def acquire(self) -> StoreLock:
         self.loc.mkdir()

@@ -215,3 +215,22 @@ def test_bad_store_urls_are_one_line(s3, tmp_path):
     spec_file = write_spec(tmp_path / "nobucket.json", spec_dict("s3://no-such-bucket-here/atlas.zarr"))
     r = run_sweep("run", str(spec_file), "--workers", "1", "--no-progress")
     assert r.returncode == 1 and "Traceback" not in r.stderr and "no-such-bucket-here" in r.stderr, r.stderr
+
+
+def test_the_s3_lock_is_exclusive(s3):
+    from sweep import store as st_store
+    from sweep.errors import StoreError
+    from sweep.storage import Location
+
+    url = f"s3://{BUCKET}/lock-only.zarr"
+    with st_store.StoreLock(url) as lock:
+        info = st_store.read_lock(url)
+        assert info["run_id"] == lock.run_id and {"host", "pid", "since", "time"} <= set(info)
+        with pytest.raises(StoreError, match="being written by another run"):
+            st_store.StoreLock(url).acquire()
+        # two creators that both saw no lock: the conditional PUT lets only the first one in
+        loc = Location(url)
+        loc.exists = lambda rel="": False
+        assert loc.create(st_store.LOCK_NAME, "{}") is False
+        assert st_store.read_lock(url)["run_id"] == lock.run_id
+    assert not st_store.read_lock(url)
