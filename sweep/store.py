@@ -294,6 +294,14 @@ def _process_start(pid: int) -> float | None:
         return None
 
 
+def _pid_namespace() -> str | None:
+    """The pid namespace of this process (Linux): two containers may share a host name, never pids."""
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
+
+
 class StaleRunError(StoreError):
     """A task of a run that no longer holds the store lock: it did not commit (the unit stays pending)."""
 
@@ -324,8 +332,8 @@ class StoreLock:
 
     def _info(self) -> dict[str, Any]:
         pid = os.getpid()
-        return {"pid": pid, "host": socket.gethostname(), "process_start": _process_start(pid),
-                "run_id": self.run_id, "since": _now(), "time": time.time()}
+        return {"pid": pid, "host": socket.gethostname(), "pid_namespace": _pid_namespace(),
+                "process_start": _process_start(pid), "run_id": self.run_id, "since": _now(), "time": time.time()}
 
     def _create(self) -> bool:
         """Create the lock if there is none; False if one is there."""
@@ -357,7 +365,7 @@ class StoreLock:
                 return self
             info = read_lock(self.loc)
             reason = stale_reason(info)
-            if reason is None and self.break_lock and info.get("host") != socket.gethostname():
+            if reason is None and self.break_lock and _unverifiable(info):
                 reason = f"broken on request (`--break-lock`): {_holder(info)}"
             if reason is None:
                 raise StoreError(_locked_message(self.loc, info))
@@ -397,12 +405,20 @@ def stale_reason(info: dict[str, Any]) -> str | None:
         return "the lock file is unreadable (its writer was killed while writing it)"
     if info.get("host") != socket.gethostname():
         return None  # cannot tell from here
+    if info.get("pid_namespace") and info["pid_namespace"] != _pid_namespace():
+        return None  # the same host name in another container: its pids are not ours to check
     started = _process_start(int(info["pid"]))
     if started is None:
         return f"process {info['pid']} that took it at {info.get('since')} no longer exists"
     if info.get("process_start") is not None and abs(started - float(info["process_start"])) > 1.0:
         return f"process {info['pid']} that took it at {info.get('since')} is gone (the pid was reused)"
     return None
+
+
+def _unverifiable(info: dict[str, Any]) -> bool:
+    """True if the lock's owner cannot be checked from here (another host, or another pid namespace)."""
+    return info.get("host") != socket.gethostname() or bool(
+        info.get("pid_namespace") and info["pid_namespace"] != _pid_namespace())
 
 
 def _holder(info: dict[str, Any]) -> str:
@@ -418,13 +434,13 @@ def _ago(seconds: float) -> str:
 def _locked_message(path, info: dict[str, Any]) -> str:
     loc = location(path)
     hint = ""
-    if info.get("host") != socket.gethostname():
+    if _unverifiable(info):
         runs = read_progress(loc).get("runs") or [{}]
         last = runs[-1].get("updated") if runs[-1].get("run_id") == info.get("run_id") else None
         seen = f"its last progress was {_ago(time.time() - last)} ago; " if last else ""
-        hint = (f"; its owner runs on another host and cannot be checked from here ({seen}a run on a node that "
-                f"was lost or a batch job that ended leaves such a lock): if no run is active there, run again "
-                f"with `--break-lock`")
+        hint = (f"; its owner runs on another host (or container) and cannot be checked from here ({seen}a run "
+                f"on a node that was lost or a batch job that ended leaves such a lock): if no run is active there, "
+                f"run again with `--break-lock`")
     return (f"{loc.url!r} is being written by another run ({_holder(info)}); two runs never write one store"
             f" (see its progress with `sweep status {loc.url}`){hint}")
 

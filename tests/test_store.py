@@ -243,3 +243,17 @@ def test_the_atlas_schema_is_pinned(template):
     assert ds["status"].attrs["flag_meanings"] == GOLDEN_SCHEMA["flag_meanings"]
     zarr_format = json.loads((path / "zarr.json").read_text())["zarr_format"]
     assert zarr_format == 3
+
+
+def test_a_lock_of_another_pid_namespace_is_not_judged_by_our_pids(template):
+    """The same host name in another container: a pid that does not exist here says nothing."""
+    spec, plan, path, lock = template
+    info = json.loads((path / st_store.LOCK_NAME).read_text())
+    info.update(pid=2**22 + 17, run_id="container-run", pid_namespace="pid:[1]")
+    (path / st_store.LOCK_NAME).write_text(json.dumps(info))
+    assert st_store.stale_reason(info) is None
+    with pytest.raises(StoreError, match="another host \\(or container\\).*--break-lock"):
+        st_store.StoreLock(path).acquire()
+    broken = st_store.StoreLock(path, break_lock=True).acquire()
+    assert "broken on request" in broken.notice
+    broken.release()
