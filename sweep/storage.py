@@ -18,7 +18,6 @@ import contextlib
 import os
 import uuid
 from pathlib import Path
-from typing import Any
 
 from sweep.errors import InputError, StoreError
 
@@ -207,9 +206,6 @@ class Location:
         except FileNotFoundError:
             return out
         return {p[len(base):] for p in found if p.startswith(base)}
-
-    def info(self) -> dict[str, Any]:
-        return {"store": self.url, "remote": self.remote}
 
 
 def location(store: str | os.PathLike | Location) -> Location:
