@@ -119,9 +119,17 @@ def test_stable_phase_locked_state_keeps_envelope_and_oscillates_at_half_drive()
     assert abs(half_drive - 1.0) == pytest.approx(eps**2 * abs(delta) / 2)  # 1.5e-3: the test resolves it
 
 
-def test_chain_follows_the_reduced_model():
+@pytest.mark.parametrize("sign", [1, -1])
+def test_chain_follows_the_reduced_model(sign, monkeypatch):
     """Same perturbed unstable state in both models, through the growth of its instability: the amplitudes
-    agree to O(eps^2) (measured: 1.3 % at eps = 0.1, 0.4 % at eps = 0.05 of the largest amplitude)."""
+    agree to O(eps^2). The constant depends on the direction of the perturbation: along +e (the eigenmode with
+    its largest component real positive) the state heads for collapse and the models differ by 12.5 % at
+    eps = 0.1 and 3.6 % at eps = 0.05 of the largest amplitude; along -e by 1.3 % and 0.4 %. Both shrink 4x
+    per halved eps; the bound is 20 eps^2."""
+    from workers.states import EdgeState
+
+    mode_psi = EdgeState.mode_psi
+    monkeypatch.setattr(EdgeState, "mode_psi", lambda self: sign * mode_psi(self))
     params = dict(omega=0.37, c1=0.6, h=0.05, gamma=0.04, branch=1, cells=10, T=30.0, amplitude=1e-2, samples=61)
     red = simulate(model="reduced", **params)
     grown = float(red["deviation"][-1] / red["deviation"][0])
@@ -132,7 +140,7 @@ def test_chain_follows_the_reduced_model():
         chain = simulate(model="kg", eps=eps, reference=False, **params)
         assert_allclose(chain["T"].values, red["T"].values, rtol=1e-12)
         diff.append(np.max(np.abs(chain["amplitude"].values - red["amplitude"].values)) / scale)
-    assert diff[1] < 0.01
+    assert diff[1] < 20 * 0.05**2
     assert 2.5 < diff[0] / diff[1] < 5.5  # O(eps^2): a factor 4 for eps halved
 
 

@@ -51,6 +51,15 @@ def leading_index(lam: np.ndarray) -> int:
     return int(best[np.argmax(lam.imag[best])])  # of a conjugate pair, the one with Im >= 0
 
 
+def _fix_phase(mode: np.ndarray) -> np.ndarray:
+    """Rotate an eigenvector so that its largest component is real and positive (a reproducible phase and sign)."""
+    flat = mode.ravel()
+    j = int(np.argmax(np.abs(flat)))
+    if not np.isfinite(flat[j]) or flat[j] == 0:
+        return mode
+    return mode * (abs(flat[j]) / flat[j])
+
+
 def _localization(mode: np.ndarray, quarter: int) -> float:
     w = np.abs(mode[0]) ** 2 + np.abs(mode[1]) ** 2
     tot = w.sum()
@@ -111,7 +120,7 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
                 x = np.zeros_like(y)
             if not np.all(np.isfinite(x)) or np.linalg.norm(x) > 1e8 * np.linalg.norm(y):
                 x = np.zeros_like(y)
-        mode = np.vstack([x, y])
+        mode = _fix_phase(np.vstack([x, y]))
         mloc = _localization(mode, lat.quarter)
     return Spectrum(lam, leading, mode, mloc)
 
@@ -130,6 +139,6 @@ def general_spectrum(x: np.ndarray, lat: Lattice, omega: float, gamma: float, h:
     mloc = float("nan")
     if with_mode:
         v = _inverse_iteration(linearization_banded(x, lat, omega, gamma, h), (3, 3), leading, x.size)
-        mode = np.vstack([v[0::2], v[1::2]])
+        mode = _fix_phase(np.vstack([v[0::2], v[1::2]]))
         mloc = _localization(mode, lat.quarter)
     return Spectrum(lam, leading, mode, mloc)
