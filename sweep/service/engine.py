@@ -151,9 +151,11 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                 status, exc = "lost", e
         await finished.put((fut, unit, status, value, exc))
 
-    def submit_one() -> None:
-        unit = todo.pop()
-        fut = client.submit(*campaign._submit_args(unit), key=plan.key(unit), retries=retries, pure=False)
+    resubmitted: set = set()
+
+    def submit_one(unit=None, key=None) -> None:
+        unit = todo.pop() if unit is None else unit
+        fut = client.submit(*campaign._submit_args(unit), key=key or plan.key(unit), retries=retries, pure=False)
         inflight[fut.key] = (fut, unit)
         task = asyncio.ensure_future(track(fut, unit))
         trackers.add(task)
@@ -180,7 +182,19 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                         await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 10)
                 continue
             inflight.pop(fut.key, None)
-            if status in ("finished", "error"):
+            if status == "error" and campaign._stale_run(exc) and not (stop.is_set() or lost or abort.is_set()):
+                # the key was still held by a task of an earlier run (a reused deterministic key): that task
+                # committed nothing; run the unit once more under a fresh key, as the CLI runner does
+                key = campaign._resubmit_key(unit, resubmitted)
+                if key is not None:
+                    with contextlib.suppress(Exception):
+                        fut.release()
+                    submit_one(unit, key)
+                    continue
+            if status == "error" and campaign._stale_run(exc):
+                await asyncio.to_thread(campaign._finish, unit, status, value, exc, None)  # records it, commits nothing
+                uncommitted += 1
+            elif status in ("finished", "error"):
                 res = await asyncio.to_thread(campaign._finish, unit, status, value, exc, None)
                 computed += 1
                 counts["units_done"] += 1
@@ -209,6 +223,8 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
         return RunOutcome("lost", "the dask scheduler was lost" if lost else "aborted", computed, left)
     if stop.is_set() and left:
         return RunOutcome("stopped", "cancelled", computed, left)
+    if left:  # a unit whose task belonged to an earlier run was not committed: queue again, it stays pending
+        return RunOutcome("lost", f"{left} unit(s) not committed", computed, left)
     return RunOutcome("complete", "", computed, 0)
 
 
