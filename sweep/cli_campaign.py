@@ -229,16 +229,7 @@ def _show(args) -> int:
 
     ds = sweep.open_atlas(path)
     tol = queries.STABILITY_TOL if args.tol is None else args.tol
-    summ = queries.summary(ds, tol).load()
-    rows = []
-    for b in summ["branch"].values:
-        for g in summ["gamma"].values:
-            for h in summ["h"].values:
-                r = summ.sel(branch=b, gamma=g, h=h)
-                rows.append({"branch": int(b), "gamma": float(g), "h": float(h), "points": int(r["points"]),
-                             "computed": int(r["computed"]), "states": int(r["states"]), "failed": int(r["failed"]),
-                             "stable_fraction": _num(r["stable_fraction"]), "max_re_lambda": _num(r["max_re_lambda"]),
-                             "omega_at": _num(r["omega_at"]), "c1_at": _num(r["c1_at"])})
+    rows = queries.summary_rows(ds, tol)
     if args.json:
         print(json.dumps({"tol": tol, "rows": rows}))
         return 0
@@ -254,12 +245,6 @@ def _show(args) -> int:
               f"{r['states']:>8} {frac:>7} {lam:>14} {om:>9} {c1:>7}")
     return 0
 
-
-def _num(x) -> float | None:
-    import math
-
-    v = float(x)
-    return None if math.isnan(v) else v
 
 
 # ---------------------------------------------------------------- verify

@@ -14,7 +14,7 @@ import xarray as xr
 
 from workers import status as st
 
-__all__ = ["STABILITY_TOL", "stable_mask", "stable_fraction", "largest_growth", "summary"]
+__all__ = ["STABILITY_TOL", "stable_mask", "stable_fraction", "largest_growth", "summary", "summary_rows"]
 
 STABILITY_TOL = 1e-8
 GROUP_DIMS = ("branch", "gamma", "h")
@@ -74,3 +74,25 @@ def summary(ds: xr.Dataset, tol: float = STABILITY_TOL) -> xr.Dataset:
     out["stable_fraction"] = stable_fraction(ds, tol)
     out.attrs["tol"] = tol
     return out
+
+
+def summary_rows(ds, tol: float = STABILITY_TOL) -> list[dict]:
+    """The rows of ``sweep show`` (and the service's ``/summary``): one dict per (branch, gamma, h),
+    NaN as None, from :func:`summary`."""
+    import math
+
+    def num(x):
+        v = float(x)
+        return None if math.isnan(v) else v
+
+    summ = summary(ds, tol).load()
+    rows = []
+    for b in summ["branch"].values:
+        for g in summ["gamma"].values:
+            for h in summ["h"].values:
+                r = summ.sel(branch=b, gamma=g, h=h)
+                rows.append({"branch": int(b), "gamma": float(g), "h": float(h), "points": int(r["points"]),
+                             "computed": int(r["computed"]), "states": int(r["states"]), "failed": int(r["failed"]),
+                             "stable_fraction": num(r["stable_fraction"]), "max_re_lambda": num(r["max_re_lambda"]),
+                             "omega_at": num(r["omega_at"]), "c1_at": num(r["c1_at"])})
+    return rows

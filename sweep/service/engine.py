@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import os
 import time
 from collections.abc import Callable
@@ -234,20 +233,5 @@ def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
     import sweep
     from sweep import queries
 
-    ds = sweep.open_atlas(path)
-    summ = queries.summary(ds, tol).load()
-    rows = []
-    for b in summ["branch"].values:
-        for g in summ["gamma"].values:
-            for h in summ["h"].values:
-                r = summ.sel(branch=b, gamma=g, h=h)
-                rows.append({"branch": int(b), "gamma": float(g), "h": float(h), "points": int(r["points"]),
-                             "computed": int(r["computed"]), "states": int(r["states"]), "failed": int(r["failed"]),
-                             "stable_fraction": _num(r["stable_fraction"]), "max_re_lambda": _num(r["max_re_lambda"]),
-                             "omega_at": _num(r["omega_at"]), "c1_at": _num(r["c1_at"])})
-    return rows
+    return queries.summary_rows(sweep.open_atlas(path), tol)
 
-
-def _num(x) -> float | None:
-    v = float(x)
-    return None if math.isnan(v) else v
