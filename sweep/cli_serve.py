@@ -214,6 +214,9 @@ def _serve(args) -> int:
     _logging(config, args.log_level)
     for k, v in {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}.items():
         os.environ.setdefault(k, v)
+    # the bookkeeping threads (template, scans, commits) are pure Python: with the default 5 ms GIL switch
+    # interval every socket read of the event loop waits up to 5 ms for the GIL while one of them runs
+    sys.setswitchinterval(float(os.environ.get("SWEEP_SERVE_SWITCH_INTERVAL", "0.0005")))
     import uvicorn
 
     from sweep.service.app import create_app

@@ -54,10 +54,14 @@ def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path):
     outcome, seconds = asyncio.run(_with_client(body))
     assert outcome.kind == "stopped" and outcome.units_left > 0
     assert seconds < 10
-    time.sleep(3)  # the cancelled tasks' threads ran on: they must not have committed (the lock is gone)
+    at_return = int((st_store.scan(plan, path).states == DONE).sum())
+    time.sleep(3)  # the cancelled tasks' threads ran on: once the lock is gone they must not commit
     states = st_store.scan(plan, path).states
     assert not np.any(states == FAILED)
-    assert int((states == DONE).sum()) == outcome.units_computed
+    assert int((states == DONE).sum()) == at_return
+    # a cancelled task that was already running may have committed before the lock was released (dask cannot
+    # stop a running task): at most the units that were in flight, and never fewer than those counted
+    assert outcome.units_computed <= at_return <= outcome.units_computed + 2 * 2 + 2  # + the window (2 threads)
 
 
 def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
