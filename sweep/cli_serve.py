@@ -216,7 +216,8 @@ def _serve(args) -> int:
         os.environ.setdefault(k, v)
     # the bookkeeping threads (template, scans, commits) are pure Python: with the default 5 ms GIL switch
     # interval every socket read of the event loop waits up to 5 ms for the GIL while one of them runs
-    sys.setswitchinterval(float(os.environ.get("SWEEP_SERVE_SWITCH_INTERVAL", "0.0005")))
+    # (measured: p99 of 100 concurrent polls 365 ms at 5 ms, 107 ms at 0.5 ms, 32 ms at 0.1 ms)
+    sys.setswitchinterval(float(os.environ.get("SWEEP_SERVE_SWITCH_INTERVAL", "0.0001")))
     import uvicorn
 
     from sweep.service.app import create_app
