@@ -15,27 +15,17 @@ import time
 from pathlib import Path
 
 from sweep.errors import InputError
+from sweep.validate import int_at_least
 
 __all__ = ["register"]
 
 
-def _positive(name: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise InputError(f"`{name}` must be a positive integer (got {text!r})") from None
-        if value < 1:
-            raise InputError(f"`{name}` must be a positive integer (got {value})")
-        return value
-
-    return parse
 
 
 def _cluster_options(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scheduler", metavar="ADDRESS", help="address of a running dask scheduler (tcp://host:port)")
-    g.add_argument("--workers", type=_positive("--workers"), metavar="N",
+    g.add_argument("--workers", type=int_at_least("--workers", 1), metavar="N",
                    help="worker processes of the embedded LocalCluster (default: one per core)")
     g.add_argument("--cluster", metavar="CONFIG",
                    help="start a cluster from a deploy config (e.g. deploy/slurm/cluster.yaml; dask-jobqueue)")

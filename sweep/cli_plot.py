@@ -14,29 +14,16 @@ code 2 and the allowed values.
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
 from sweep.errors import InputError
+from sweep.validate import float_arg as _float
+from sweep.validate import int_arg as _int
 
 __all__ = ["register", "run_plot", "run_paper", "KINDS"]
 
 KINDS = ("heatmap", "branches", "power", "chart", "state", "spacetime")
-
-
-def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
 def register(subparsers) -> None:

@@ -2,28 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
 from sweep.errors import InputError
-from sweep.validate import choice, finite, positive, positive_int
+from sweep.validate import choice, finite, float_arg, int_arg, positive, positive_int
 
-__all__ = ["register", "point_summary", "add_state_arguments", "state_parameters", "float_arg", "int_arg"]
-
-
-def float_arg(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def int_arg(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+__all__ = ["register", "point_summary", "add_state_arguments", "state_parameters"]
 
 
 def add_state_arguments(p, solver: bool = True) -> None:

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from sweep.errors import InputError
+from sweep.validate import int_at_least
 
 __all__ = ["register"]
 
@@ -24,17 +25,6 @@ def _state_dir(text: str | None) -> Path:
     return Path(text or os.environ.get("SWEEP_STATE") or "sweep-state")
 
 
-def _nonnegative(name: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise InputError(f"`{name}` must be a non-negative integer (got {text!r})") from None
-        if value < 0:
-            raise InputError(f"`{name}` must be a non-negative integer (got {value})")
-        return value
-
-    return parse
 
 
 def _positive_float(name: str):
@@ -68,22 +58,22 @@ def register(subparsers) -> None:
                                                       "on other hosts, a filesystem they share")
     p.add_argument("--host", default=d.host, help=f"address to bind (default {d.host}; a non-loopback address "
                                                   f"needs a token)")
-    p.add_argument("--port", type=_nonnegative("--port"), default=d.port, help=f"port (default {d.port})")
+    p.add_argument("--port", type=int_at_least("--port", 0), default=d.port, help=f"port (default {d.port})")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scheduler", metavar="ADDRESS", help="a running dask scheduler (default: an embedded cluster)")
-    g.add_argument("--workers", type=_nonnegative("--workers"), metavar="N",
+    g.add_argument("--workers", type=int_at_least("--workers", 0), metavar="N",
                    help="workers of the embedded LocalCluster (default: one per core)")
-    p.add_argument("--max-running", type=_nonnegative("--max-running"), default=d.max_running,
+    p.add_argument("--max-running", type=int_at_least("--max-running", 0), default=d.max_running,
                    help=f"campaigns running at once, all users (default {d.max_running}; 0 holds the queue)")
-    p.add_argument("--user-max-queued", type=_nonnegative("--user-max-queued"), default=d.user_max_queued,
+    p.add_argument("--user-max-queued", type=int_at_least("--user-max-queued", 0), default=d.user_max_queued,
                    help=f"queued campaigns per user (default {d.user_max_queued})")
-    p.add_argument("--user-max-running", type=_nonnegative("--user-max-running"), default=d.user_max_running,
+    p.add_argument("--user-max-running", type=int_at_least("--user-max-running", 0), default=d.user_max_running,
                    help=f"running campaigns per user (default {d.user_max_running})")
-    p.add_argument("--max-points", type=_nonnegative("--max-points"), default=d.max_points,
+    p.add_argument("--max-points", type=int_at_least("--max-points", 0), default=d.max_points,
                    help=f"grid points of one campaign (default {d.max_points:,})")
-    p.add_argument("--max-cells", type=_nonnegative("--max-cells"), default=d.max_cells,
+    p.add_argument("--max-cells", type=int_at_least("--max-cells", 0), default=d.max_cells,
                    help=f"lattice cells of one campaign (default {d.max_cells})")
-    p.add_argument("--max-body-bytes", type=_nonnegative("--max-body-bytes"), default=d.max_body_bytes,
+    p.add_argument("--max-body-bytes", type=int_at_least("--max-body-bytes", 0), default=d.max_body_bytes,
                    help=f"size of a submitted spec (default {d.max_body_bytes})")
     p.add_argument("--cancel-timeout", type=_positive_float("--cancel-timeout"), default=d.cancel_timeout,
                    help=f"seconds the units in flight of a cancelled campaign may take (default {d.cancel_timeout:g})")

@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 from sweep.cli_point import add_state_arguments
-from sweep.cli_point import float_arg as _float
-from sweep.cli_point import int_arg as _int
 from sweep.errors import InputError
+from sweep.validate import float_arg as _float
+from sweep.validate import int_arg as _int
 
 __all__ = ["register", "run"]
 

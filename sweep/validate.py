@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 
 from sweep.errors import InputError
 
-__all__ = ["finite", "positive", "positive_int", "choice"]
+__all__ = ["finite", "positive", "positive_int", "choice", "float_arg", "int_arg", "int_at_least"]
 
 
 def finite(name: str, value: float) -> float:
@@ -33,3 +34,36 @@ def choice(name: str, value, allowed) -> object:
     if value not in allowed:
         raise InputError(f"`{name}` must be one of {', '.join(map(str, allowed))} (got {value!r}).")
     return value
+
+
+# ---------------------------------------------------------------- argparse types
+def float_arg(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def int_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def int_at_least(name: str, minimum: int):
+    """An argparse type: an integer >= ``minimum`` (argparse names the option ``name`` in its one-line error)."""
+    what = "a positive integer" if minimum == 1 else "a non-negative integer" if minimum == 0 \
+        else f"an integer >= {minimum}"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what} (got {text!r})") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be {what} (got {value})")
+        return value
+
+    return parse
+
