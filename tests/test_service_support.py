@@ -17,6 +17,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from tests.conftest import reference_atlas  # noqa: F401  (re-exported for the service tests)
+
 BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 TINY = {
@@ -162,26 +164,6 @@ def wait_for(get, predicate, timeout: float, interval: float = 0.2):
         if time.monotonic() - t0 > timeout:
             raise AssertionError(f"timed out after {timeout} s; last value: {value!r}")
         time.sleep(interval)
-
-
-def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
-    """Every variable of a spec's atlas computed in this process, unit by unit (no dask, no store)."""
-    from sweep.plan import make_plan
-    from sweep.spec import parse_spec
-    from workers.states import VARIABLES
-    from workers.unit import compute_unit
-
-    s = parse_spec(spec)
-    plan = make_plan(s)
-    axes = s.axes
-    out = {name: np.zeros(plan.shape, dtype=dtype) for name, dtype in VARIABLES.items()}
-    for unit in plan.units():
-        arrays = compute_unit(axes["omega"], axes["c1"][unit.c1_start:unit.c1_stop], unit.h, unit.gamma, unit.branch,
-                              cells=s.lattice.cells, c2=s.lattice.c2, boundary=s.lattice.boundary,
-                              method=s.solver.method, tol=s.solver.tol, max_iter=s.solver.max_iter)
-        for name in VARIABLES:
-            out[name][unit.selection] = arrays[name][None, None, None]
-    return out
 
 
 def assert_atlas_equal(path: str | Path, reference: dict[str, np.ndarray]) -> None:
