@@ -202,7 +202,9 @@ def _serve(args) -> int:
     except BlockingIOError:
         raise InputError(f"`--state`: another `sweep serve` is running on {os.fspath(state)!r}") from None
     _logging(config, args.log_level)
-    for k, v in {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}.items():
+    from sweep.runner import BLAS_ENV
+
+    for k, v in BLAS_ENV.items():
         os.environ.setdefault(k, v)
     # the bookkeeping threads (template, scans, commits) are pure Python: with the default 5 ms GIL switch
     # interval every socket read of the event loop waits up to 5 ms for the GIL while one of them runs

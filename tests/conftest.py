@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+from sweep.runner import BLAS_ENV  # noqa: E402,F401  (one definition: the runner's)
 
 SMALL_SPEC = {
     "lattice": {"cells": 12, "c2": 1.0, "boundary": "paper"},

@@ -15,7 +15,7 @@ import pytest
 import sweep
 from sweep import store as st_store
 from sweep.plan import DONE, PENDING, make_plan
-from sweep.runner import run_campaign
+from sweep.runner import BLAS_ENV, run_campaign
 from sweep.spec import parse_spec
 from tests.conftest import (
     assert_atlas_equal,
@@ -64,7 +64,7 @@ def test_sigkill_of_a_worker_mid_campaign(tmp_path, reference):
             killed.set()
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                      env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}) as cluster, \
+                      env=dict(BLAS_ENV)) as cluster, \
             Client(cluster) as client:
         worker_pids = client.run(os.getpid)
         pids["victim"] = sorted(worker_pids.values())[0]
@@ -77,7 +77,8 @@ def test_sigkill_of_a_worker_mid_campaign(tmp_path, reference):
     assert_atlas_equal(ds, reference)
 
 
-def test_sigkill_of_the_driver_then_resume_computes_only_the_missing_units(tmp_path, reference):
+def _start_driver(tmp_path):
+    """`sweep run` of the long spec in its own session (2 embedded workers): (spec, store path, plan, process)."""
     spec = long_spec(tmp_path / "atlas.zarr")
     path = Path(spec["run"]["store"])
     plan = make_plan(parse_spec(spec))
@@ -85,6 +86,11 @@ def test_sigkill_of_the_driver_then_resume_computes_only_the_missing_units(tmp_p
     cmd = sweep_cmd("run", str(spec_file), "--workers", "2", "--dashboard", "none", "--no-progress")
     driver = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               start_new_session=True)
+    return spec, path, plan, driver
+
+
+def test_sigkill_of_the_driver_then_resume_computes_only_the_missing_units(tmp_path, reference):
+    spec, path, plan, driver = _start_driver(tmp_path)
     try:
         wait_for(lambda: _done(plan, path) >= 3, timeout=120, interval=0.03, what="3 committed units")
         children = psutil.Process(driver.pid).children(recursive=True)
@@ -140,13 +146,7 @@ def test_a_second_concurrent_run_is_refused(tmp_path):
 
 
 def test_ctrl_c_stops_cleanly_and_resume_continues(tmp_path, reference):
-    spec = long_spec(tmp_path / "atlas.zarr")
-    path = Path(spec["run"]["store"])
-    plan = make_plan(parse_spec(spec))
-    spec_file = write_spec(tmp_path / "spec.json", spec)
-    cmd = sweep_cmd("run", str(spec_file), "--workers", "2", "--dashboard", "none", "--no-progress")
-    driver = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              start_new_session=True)
+    spec, path, plan, driver = _start_driver(tmp_path)
     try:
         wait_for(lambda: _done(plan, path) >= 2, timeout=120, interval=0.03, what="2 committed units")
         os.killpg(driver.pid, signal.SIGINT)  # what a terminal does on Ctrl-C: the whole process group

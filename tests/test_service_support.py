@@ -17,9 +17,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from sweep.runner import BLAS_ENV  # noqa: E402  (one definition: the runner's)
 from tests.conftest import reference_atlas  # noqa: F401  (re-exported for the service tests)
-
-BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 TINY = {
     "lattice": {"cells": 10, "c2": 1.0, "boundary": "paper"},

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 BUDGETS = {"quick": 120.0, "full": 900.0}
-BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+from sweep.runner import BLAS_ENV  # noqa: E402  (one definition: the runner's)
 
 
 def run(outdir: Path, quick: bool, workers: int | None) -> dict:
