@@ -21,10 +21,10 @@ import json
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
 from sweep.errors import SpecError
 
@@ -114,6 +114,30 @@ class Axis(BaseModel):
         return {"start": self.start, "stop": self.stop, "num": self.num}
 
 
+def _axis_schema(title: str, minimum: dict[str, float] | None = None) -> dict[str, Any]:
+    """The JSON schema of what a grid axis accepts (not of the :class:`Axis` model): a number, a non-empty list
+    of numbers (strictly increasing: checked, not expressible here) or exactly ``{start, stop, num}``."""
+    number = {"type": "number", **(minimum or {})}
+    return {"title": title, "anyOf": [
+        number,
+        {"type": "array", "items": number, "minItems": 1, "uniqueItems": True},
+        {"type": "object", "additionalProperties": False, "required": ["start", "stop", "num"],
+         "properties": {"start": number, "stop": number, "num": {"type": "integer", "minimum": 1}}},
+    ]}
+
+
+def _axis_field(title: str, minimum: dict[str, float] | None = None) -> Any:
+    return Annotated[Axis, WithJsonSchema(_axis_schema(title, minimum))]
+
+
+_BRANCH_SCHEMA = {"title": "Branch", "default": [1, -1], "anyOf": [
+    {"type": "integer", "enum": [1, -1]},
+    {"type": "string", "enum": ["both"]},
+    {"type": "array", "items": {"type": "integer", "enum": [1, -1]}, "minItems": 1, "maxItems": 2,
+     "uniqueItems": True},
+]}
+
+
 def _axis(info_name: str, raw: Any) -> Axis:
     try:
         return Axis.parse(raw)
@@ -130,11 +154,11 @@ class LatticeSpec(BaseModel):
 
 class GridSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    omega: Axis
-    c1: Axis
-    h: Axis
-    gamma: Axis
-    branch: tuple[int, ...] = (1, -1)
+    omega: _axis_field("Omega")
+    c1: _axis_field("C1", {"exclusiveMinimum": 0})
+    h: _axis_field("H")
+    gamma: _axis_field("Gamma", {"minimum": 0})
+    branch: Annotated[tuple[int, ...], WithJsonSchema(_BRANCH_SCHEMA)] = (1, -1)
 
     @field_validator("omega", "c1", "h", "gamma", mode="before")
     @classmethod

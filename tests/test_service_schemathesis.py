@@ -16,6 +16,11 @@ from schemathesis.checks import (
 
 from tests.test_service_support import Service, add_token, free_port, tiny_spec
 
+@schemathesis.serializer("application/toml")
+def _toml(ctx, value) -> bytes:  # a TOML body is text (generated strings, or the schema's example)
+    return value.encode() if isinstance(value, str) else str(value).encode()
+
+
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
           response_schema_conformance]
 
@@ -51,13 +56,28 @@ def test_api_conforms_to_its_schema(api_schema, fuzz_service):
         c.post(f"/campaigns/{c.get('/campaigns').json()['items'][0]['id']}/cancel")
     operations = [result.ok() for result in api_schema.get_all_operations()]
     assert len(operations) >= 12
+    submits: list[int] = []
     for operation in operations:
         @given(case=operation.as_strategy())
         @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         def check(case):
-            case.call_and_validate(headers=headers, checks=CHECKS)
+            response = case.call_and_validate(headers=headers, checks=CHECKS)
+            if case.method == "POST" and case.path == "/v1/campaigns":
+                submits.append(response.status_code)
 
         check()
+        for strategy in operation.get_strategies_from_examples():  # the schema's own examples
+            @given(case=strategy)
+            @settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+            def check_example(case):
+                response = case.call_and_validate(headers=headers, checks=CHECKS)
+                if case.method == "POST" and case.path == "/v1/campaigns":
+                    submits.append(response.status_code)
+
+            check_example()
+    # the schema describes what a spec accepts (axes as numbers, lists or ranges), so generated bodies get past
+    # the parser to the size and cap checks, not only to 422
+    assert any(code in (201, 409, 413, 429) for code in submits), sorted(set(submits))
     log = fuzz_service.log()
     assert "Traceback" not in log and "database is locked" not in log
 

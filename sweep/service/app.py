@@ -277,8 +277,9 @@ def create_app(config: ServiceConfig) -> FastAPI:
     @router.post("/campaigns", status_code=201, response_model=m.Campaign, responses=_responses(409, 413, 415, 429),
                  summary="submit a campaign (spec as JSON or TOML)",
                  openapi_extra={"requestBody": {"required": True, "content": {
-                     "application/json": {"schema": {"$ref": "#/components/schemas/CampaignSpec"}},
-                     "application/toml": {"schema": {"type": "string"}}}}})
+                     "application/json": {"schema": {"$ref": "#/components/schemas/CampaignSpec"},
+                                          "example": _EXAMPLE_SPEC},
+                     "application/toml": {"schema": {"type": "string"}, "example": _EXAMPLE_TOML}}}})
     async def submit(request: Request, response: Response, user: UserDep,
                      priority: Annotated[int, Query(ge=-100, le=100, description="higher starts first, per user")] = 0,
                      idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> m.Campaign:
@@ -613,6 +614,28 @@ def _version() -> m.Version:
         with contextlib.suppress(md.PackageNotFoundError):
             pkgs[name] = md.version(name)
     return m.Version(sweep=__version__, api="v1", python=platform.python_version(), packages=pkgs)
+
+
+# a small campaign (one branch, 2 x 16 points): the request-body example of the schema (and of its UI)
+_EXAMPLE_SPEC: dict[str, Any] = {
+    "lattice": {"cells": 12},
+    "grid": {"omega": {"start": 0.05, "stop": 0.5, "num": 8}, "c1": [0.3, 0.5], "h": 0.05, "gamma": 0.02,
+             "branch": -1},
+    "run": {"c1_per_unit": 1},
+}
+_EXAMPLE_TOML = """[lattice]
+cells = 12
+
+[grid]
+omega = { start = 0.05, stop = 0.5, num = 8 }
+c1 = [0.3, 0.5]
+h = 0.05
+gamma = 0.02
+branch = -1
+
+[run]
+c1_per_unit = 1
+"""
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
