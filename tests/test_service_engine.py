@@ -1,6 +1,7 @@
 """The service's asynchronous driver on a real (in-process, asynchronous) dask cluster: a cancel stops
 submitting and, past the cancel timeout, cancels the units in flight, which then never commit; an abort
-returns at once; neither marks anything failed; a full run commits every unit."""
+returns at once; neither marks anything failed; a full run commits every unit. Through the API: a cancel of
+units that run far longer than `--cancel-timeout` ends within the timeout."""
 
 from __future__ import annotations
 
@@ -90,3 +91,41 @@ def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
     assert second.kind == "complete" and second.units_computed == len(seen)
     assert [done for _, done in seen] == list(range(plan.n_units - len(seen) + 1, plan.n_units + 1))
     assert np.all(st_store.scan(plan, path).states == DONE)
+
+
+def test_cancel_through_the_api_is_bounded_by_the_cancel_timeout(tmp_path):
+    """A running campaign whose units take far longer than ``--cancel-timeout``: POST .../cancel reaches
+    ``cancelled`` within the timeout (plus bookkeeping), not when the units would have finished, and the
+    abandoned units commit nothing afterwards."""
+    from tests.test_service_support import Service, add_token, committed_units, events, wait_state
+
+    state = tmp_path / "state"
+    token = add_token(state, "alice")
+    timeout = 2.0
+    spec = tiny_spec(cells=240, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
+                                                                                   "num": 40}, branch=-1)
+    spec["run"]["c1_per_unit"] = 4  # 2 units of 160 points at 479 sites: far longer than the timeout
+    svc = Service(state, "--workers", "2", "--cancel-timeout", str(timeout))
+    try:
+        svc.start()
+        with svc.client(token) as c:
+            r = c.post("/campaigns", json=spec)
+            assert r.status_code == 201, r.text
+            cid = r.json()["id"]
+            wait_state(c, cid, "running", timeout=60)
+            time.sleep(1.0)  # both units are running on the workers
+            t0 = time.monotonic()
+            assert c.post(f"/campaigns/{cid}/cancel").status_code == 202
+            camp = wait_state(c, cid, ("cancelled", "succeeded"), timeout=60)
+            seconds = time.monotonic() - t0
+            assert camp["state"] == "cancelled"
+            assert seconds < timeout + 3, f"the cancel took {seconds:.1f} s with a {timeout} s timeout"
+            evs = events(c, cid)
+            assert [e["data"]["state"] for e in evs if e["type"] == "state"] == ["running", "cancelling", "cancelled"]
+            assert not [e for e in evs if e["type"] == "unit"], "a unit finished before the cancel: too fast a spec"
+            store = c.get(f"/campaigns/{cid}/atlas").json()["path"]
+            time.sleep(4)  # the abandoned tasks run on in the workers; the lock is gone, so they must not commit
+            assert committed_units(spec, store) == set()
+            assert camp["progress"]["units_done"] == 0
+    finally:
+        svc.stop()

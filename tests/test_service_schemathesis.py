@@ -16,6 +16,7 @@ from schemathesis.checks import (
 
 from tests.test_service_support import Service, add_token, free_port, tiny_spec
 
+
 @schemathesis.serializer("application/toml")
 def _toml(ctx, value) -> bytes:  # a TOML body is text (generated strings, or the schema's example)
     return value.encode() if isinstance(value, str) else str(value).encode()
