@@ -198,19 +198,27 @@ class Campaign:
             self._bar.close()
             self._bar = None
 
-    # ---- bookkeeping shared by both drivers
-    def _submit_args(self, unit: Unit) -> tuple:
+    # ---- the unit-driver interface: what a driver (``run``, ``arun``, the service's ``drive``) calls
+    #
+    #   prepare()                      lock, template, resume scan -> ``pending``
+    #   window(threads)                how many units to keep in flight
+    #   task_args(unit)                the arguments of ``client.submit`` (task function first), key plan.key(unit)
+    #   is_stale_run(exc)              the task ran for another run (a reused key): it committed nothing
+    #   resubmit_key(unit, seen)       a fresh key for one resubmission of such a unit, or None
+    #   finish_unit(unit, status, value, exc, on_unit)   record a finished/errored task (writes failed points)
+    #   close(state)                   progress record, lock released
+    def task_args(self, unit: Unit) -> tuple:
         params = dict(self._params_common, c1=self.spec.axes["c1"][unit.c1_start:unit.c1_stop])
         # an absolute path (workers elsewhere do not share the driver's working directory), or the URL
         return (run_unit, self.loc.for_workers(), unit, params, self.lock.run_id)
 
-    def _stale_run(self, error: BaseException | None) -> bool:
+    def is_stale_run(self, error: BaseException | None) -> bool:
         """A result of a task that ran for another run (a reused key): nothing was committed."""
         return isinstance(error, st_store.StaleRunError) or (
             isinstance(error, StoreError) and "no longer holds the lock" in str(error)
             and self.lock.run_id not in str(error))
 
-    def _resubmit_key(self, unit: Unit, resubmitted: set) -> str | None:
+    def resubmit_key(self, unit: Unit, resubmitted: set) -> str | None:
         """The fresh key for one resubmission of a unit whose result came from another run's task, or None."""
         if unit.index in resubmitted:
             return None
@@ -219,7 +227,7 @@ class Campaign:
                  f"resubmitted under a fresh key")
         return self.plan.key(unit) + "-r1"
 
-    def _window(self, threads: int) -> int:
+    def window(self, threads: int) -> int:
         return self.spec.run.window or 2 * max(threads, 1) + 2
 
     def _start(self, threads: int) -> None:
@@ -231,10 +239,10 @@ class Campaign:
             self._bar = tqdm(total=total, unit="pt", desc="points", file=sys.stderr,
                              smoothing=0.1, mininterval=0.5)
 
-    def _finish(self, unit: Unit, status: str, value: Any, error: BaseException | None,
+    def finish_unit(self, unit: Unit, status: str, value: Any, error: BaseException | None,
                 on_unit: Callable | None) -> UnitResult:
         points = self.plan.points(unit)
-        if status != "finished" and self._stale_run(error):
+        if status != "finished" and self.is_stale_run(error):
             # the task ran for an earlier run that lost the lock (a reused key): it committed nothing and
             # the unit stays pending for the next run; never commit it as failed
             self.say(f"unit {unit.name}: its task belonged to a run that no longer holds the lock; "
@@ -294,7 +302,7 @@ class Campaign:
         self._start(threads)
         todo = list(self.pending)
         todo.reverse()  # pop() from the end: plan order
-        window = self._window(threads)
+        window = self.window(threads)
         retries = self.spec.run.retries
         futures: dict[Any, Unit] = {}
         inflight: dict[Any, Any] = {}
@@ -304,7 +312,7 @@ class Campaign:
 
         def submit_one(ac, unit=None, key=None):
             unit = unit or todo.pop()
-            fut = client.submit(*self._submit_args(unit), key=key or self.plan.key(unit), retries=retries,
+            fut = client.submit(*self.task_args(unit), key=key or self.plan.key(unit), retries=retries,
                                 pure=False)
             futures[fut.key] = unit
             inflight[fut.key] = fut
@@ -318,15 +326,15 @@ class Campaign:
                 unit = futures.pop(fut.key)
                 inflight.pop(fut.key, None)
                 if fut.status == "finished":
-                    self._finish(unit, "finished", fut.result(), None, on_unit)
+                    self.finish_unit(unit, "finished", fut.result(), None, on_unit)
                 elif fut.status == "error":
                     exc = _exception(fut)
-                    key = self._resubmit_key(unit, resubmitted) if self._stale_run(exc) else None
+                    key = self.resubmit_key(unit, resubmitted) if self.is_stale_run(exc) else None
                     if key is not None and not _stopped(stop):
                         fut.release()
                         submit_one(ac, unit, key)
                         continue
-                    self._finish(unit, "error", None, exc, on_unit)
+                    self.finish_unit(unit, "error", None, exc, on_unit)
                 else:  # cancelled: not a failure of the unit; it stays pending for the next run
                     self.result.units_lost += 1
                 fut.release()
@@ -358,7 +366,7 @@ class Campaign:
         threads = sum(nthreads.values())
         self._start(threads)
         todo = list(reversed(self.pending))
-        window = self._window(threads)
+        window = self.window(threads)
         futures: dict[Any, Unit] = {}
         t0 = time.perf_counter()
         ac = as_completed([], with_results=False)
@@ -367,7 +375,7 @@ class Campaign:
 
         def submit_one(unit=None, key=None):
             unit = unit or todo.pop()
-            fut = client.submit(*self._submit_args(unit), key=key or self.plan.key(unit),
+            fut = client.submit(*self.task_args(unit), key=key or self.plan.key(unit),
                                 retries=self.spec.run.retries, pure=False)
             futures[fut.key] = unit
             ac.add(fut)
@@ -379,15 +387,15 @@ class Campaign:
                 unit = futures.pop(fut.key)
                 if fut.status == "finished":
                     value = await fut
-                    await asyncio.to_thread(self._finish, unit, "finished", value, None, on_unit)
+                    await asyncio.to_thread(self.finish_unit, unit, "finished", value, None, on_unit)
                 elif fut.status == "error":
                     exc = await fut.exception()
-                    key = self._resubmit_key(unit, resubmitted) if self._stale_run(exc) else None
+                    key = self.resubmit_key(unit, resubmitted) if self.is_stale_run(exc) else None
                     if key is not None and not _stopped(stop):
                         fut.release()
                         submit_one(unit, key)
                         continue
-                    await asyncio.to_thread(self._finish, unit, "error", None, exc, on_unit)
+                    await asyncio.to_thread(self.finish_unit, unit, "error", None, exc, on_unit)
                 else:  # cancelled: stays pending
                     self.result.units_lost += 1
                 fut.release()

@@ -86,7 +86,7 @@ def test_a_key_held_by_an_earlier_runs_task_is_resubmitted_not_committed_failed(
         campaign = Campaign(spec, progress=False, say=said.append).prepare()
         try:
             (unit,) = campaign.pending
-            _, store, _, params, _ = campaign._submit_args(unit)
+            _, store, _, params, _ = campaign.task_args(unit)
             earlier_run = client.submit(_after, 2.0, "an-earlier-run", pure=False)
             held = client.submit(run_unit, store, unit, params, earlier_run, key=campaign.plan.key(unit), retries=0)
             result = campaign.run(client)
@@ -120,5 +120,5 @@ def test_arun_counts_the_threads_of_an_asynchronous_client(tmp_path):
                 await asyncio.to_thread(campaign.close)
 
     campaign, result = asyncio.run(main())
-    assert result.threads == 3 and campaign._window(result.threads) == 8
+    assert result.threads == 3 and campaign.window(result.threads) == 8
     assert result.units_computed == 1

@@ -2,10 +2,10 @@
 
 :func:`drive` runs one campaign on an asynchronous ``distributed.Client`` on the caller's event loop.
 It reuses the engine's pieces as they are: :class:`sweep.runner.Campaign` for the lock, the template, the
-resume scan and the per-unit bookkeeping (``prepare``, ``close`` and the unit commit of failures), the
-same task function (:func:`sweep.runner.run_unit`) with the same arguments and the same deterministic
-keys (:meth:`sweep.plan.Plan.key`), so a service campaign and ``sweep run`` of the same spec write the
-same atlas. What it adds is what a long-running service needs and ``Campaign.arun`` does not do:
+resume scan and the per-unit bookkeeping (its unit-driver interface: ``prepare``, ``window``, ``task_args``,
+``finish_unit``, ``close``), the same task function (:func:`sweep.runner.run_unit`) with the same arguments
+and the same deterministic keys (:meth:`sweep.plan.Plan.key`), so a service campaign and ``sweep run`` of
+the same spec write the same atlas. What it adds is what a long-running service needs and ``Campaign.arun`` does not do:
 
 - a unit whose future is *cancelled* (the client lost the scheduler, or the service cancelled it) is
   not committed as failed: it stays pending and the next run computes it;
@@ -127,7 +127,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                        counts: dict[str, int], on_unit) -> RunOutcome:
     plan = campaign.plan
     threads = sum((await client.nthreads()).values())
-    window = campaign._window(threads)
+    window = campaign.window(threads)
     retries = campaign.spec.run.retries
     todo = list(reversed(campaign.pending))  # pop() from the end: plan order
     inflight: dict[str, tuple[Any, Any]] = {}
@@ -154,7 +154,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
     def submit_one(unit=None, key=None) -> None:
         unit = todo.pop() if unit is None else unit
-        fut = client.submit(*campaign._submit_args(unit), key=key or plan.key(unit), retries=retries, pure=False)
+        fut = client.submit(*campaign.task_args(unit), key=key or plan.key(unit), retries=retries, pure=False)
         inflight[fut.key] = (fut, unit)
         task = asyncio.ensure_future(track(fut, unit))
         trackers.add(task)
@@ -181,20 +181,21 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                         await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 10)
                 continue
             inflight.pop(fut.key, None)
-            if status == "error" and campaign._stale_run(exc) and not (stop.is_set() or lost or abort.is_set()):
+            if status == "error" and campaign.is_stale_run(exc) and not (stop.is_set() or lost or abort.is_set()):
                 # the key was still held by a task of an earlier run (a reused deterministic key): that task
                 # committed nothing; run the unit once more under a fresh key, as the CLI runner does
-                key = campaign._resubmit_key(unit, resubmitted)
+                key = campaign.resubmit_key(unit, resubmitted)
                 if key is not None:
                     with contextlib.suppress(Exception):
                         fut.release()
                     submit_one(unit, key)
                     continue
-            if status == "error" and campaign._stale_run(exc):
-                await asyncio.to_thread(campaign._finish, unit, status, value, exc, None)  # records it, commits nothing
+            if status == "error" and campaign.is_stale_run(exc):
+                # records it, commits nothing
+                await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
                 uncommitted += 1
             elif status in ("finished", "error"):
-                res = await asyncio.to_thread(campaign._finish, unit, status, value, exc, None)
+                res = await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
                 computed += 1
                 counts["units_done"] += 1
                 counts["points_done"] += res.points
