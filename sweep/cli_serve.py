@@ -13,10 +13,11 @@ import json
 import logging
 import os
 import sys
+import time
 from pathlib import Path
 
 from sweep.errors import InputError
-from sweep.validate import int_at_least
+from sweep.validate import duration_arg, int_at_least
 
 __all__ = ["register"]
 
@@ -86,6 +87,8 @@ def register(subparsers) -> None:
     a = tsub.add_parser("add", help="create a token for a user (printed once; only its hash is stored)")
     a.add_argument("user", metavar="USER")
     a.add_argument("--admin", action="store_true", help="the user sees and manages every campaign")
+    a.add_argument("--expires", type=duration_arg, metavar="DURATION",
+                   help="valid for this long (90s, 30m, 12h, 30d, 2w; default: until revoked)")
     a.add_argument("--state", metavar="DIR", default=argparse.SUPPRESS)
     a.set_defaults(func=_token_add)
     r = tsub.add_parser("revoke", help="revoke a token (by its id) or every token of a user")
@@ -118,6 +121,19 @@ def register(subparsers) -> None:
     _client_options(p)
     p.set_defaults(func=_cancel)
 
+    p = subparsers.add_parser("resubmit", help="queue a finished campaign again (computes only what is missing)")
+    p.add_argument("id", metavar="ID")
+    p.add_argument("--retry-failed", action="store_true", help="compute the failed units again")
+    _client_options(p)
+    p.set_defaults(func=_resubmit)
+
+    p = subparsers.add_parser("priority", help="change a campaign's priority (orders your queued campaigns)")
+    p.add_argument("id", metavar="ID")
+    p.add_argument("priority", type=int_at_least("PRIORITY", -100), metavar="PRIORITY",
+                   help="-100 to 100; higher starts first")
+    _client_options(p)
+    p.set_defaults(func=_priority)
+
 
 # ---------------------------------------------------------------- the service
 def _open_db(args):
@@ -137,11 +153,13 @@ def _token_add(args) -> int:
         raise InputError(f"`USER` must be a non-empty name of at most 100 characters (got {args.user!r})")
     db = _open_db(args)
     try:
-        token_id, token = add_token(db, args.user.strip(), args.admin)
+        token_id, token = add_token(db, args.user.strip(), args.admin, args.expires)
     finally:
         db.close()
     print(token)
-    print(f"token {token_id} for {args.user}{' (admin)' if args.admin else ''}; it is shown only now", file=sys.stderr)
+    until = f", valid until {_utc(time.time() + args.expires)}" if args.expires else ""
+    print(f"token {token_id} for {args.user}{' (admin)' if args.admin else ''}{until}; it is shown only now",
+          file=sys.stderr)
     return 0
 
 
@@ -157,18 +175,25 @@ def _token_revoke(args) -> int:
     return 0
 
 
-def _token_list(args) -> int:
+def _utc(t: float) -> str:
     import datetime as dt
 
+    return dt.datetime.fromtimestamp(t, dt.UTC).isoformat(timespec="seconds")
+
+
+def _token_list(args) -> int:
     db = _open_db(args)
     try:
         rows = db.all_tokens()
     finally:
         db.close()
+    now = time.time()
     for r in rows:
-        when = dt.datetime.fromtimestamp(r["created"], dt.UTC).isoformat(timespec="seconds")
-        state = "revoked" if r["revoked"] else "active"
-        print(f"{r['id']}  {r['user']:<20} {'admin' if r['admin'] else 'user ':<5}  {state:<7}  created {when}")
+        expired = r["expires"] is not None and r["expires"] <= now
+        state = "revoked" if r["revoked"] else "expired" if expired else "active"
+        until = f"  expires {_utc(r['expires'])}" if r["expires"] is not None else ""
+        print(f"{r['id']}  {r['user']:<20} {'admin' if r['admin'] else 'user ':<5}  {state:<7}  "
+              f"created {_utc(r['created'])}{until}")
     return 0
 
 
@@ -320,16 +345,33 @@ def _watch(args) -> int:
     return 0 if state == "succeeded" else 1
 
 
-def _cancel(args) -> int:
+def _request(args, method: str, path: str, done: str, **kw) -> int:
+    """One request of a client subcommand: the campaign as JSON with --json, else one line on stderr."""
     from sweep.service.client import ServiceError
 
     with _client(args) as c:
         try:
-            camp = c.request("POST", f"/campaigns/{args.id}/cancel")
+            camp = c.request(method, path, **kw)
         except ServiceError as exc:
             return _client_error(exc)
     if args.json:
         print(json.dumps(camp))
     else:
-        print(f"{camp['id']}: cancel requested ({camp['state']})", file=sys.stderr)
+        print(f"{camp['id']}: {done} ({camp['state']}, priority {camp['priority']})", file=sys.stderr)
     return 0
+
+
+def _cancel(args) -> int:
+    return _request(args, "POST", f"/campaigns/{args.id}/cancel", "cancel requested")
+
+
+def _resubmit(args) -> int:
+    return _request(args, "POST", f"/campaigns/{args.id}/resubmit", "resubmitted",
+                    params={"retry_failed": "true"} if args.retry_failed else None)
+
+
+def _priority(args) -> int:
+    if args.priority > 100:
+        raise InputError(f"`PRIORITY` must be from -100 to 100 (got {args.priority})")
+    return _request(args, "PATCH", f"/campaigns/{args.id}", f"priority set to {args.priority}",
+                    json={"priority": args.priority})

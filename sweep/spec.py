@@ -108,6 +108,11 @@ class Axis(BaseModel):
     def __len__(self) -> int:
         return len(self.values) if self.values is not None else self.num
 
+    @property
+    def minimum(self) -> float:
+        """The smallest value, without building the array (a range of any ``num`` costs nothing to check)."""
+        return min(self.values) if self.values is not None else self.start
+
     def to_json(self) -> list[float] | dict[str, Any]:
         if self.values is not None:
             return list(self.values)
@@ -168,15 +173,15 @@ class GridSpec(BaseModel):
     @field_validator("c1")
     @classmethod
     def _c1_positive(cls, axis: Axis) -> Axis:
-        if axis.array.min() <= 0:
-            raise ValueError(f"all values must be > 0 (got {axis.array.min():g})")
+        if axis.minimum <= 0:
+            raise ValueError(f"all values must be > 0 (got {axis.minimum:g})")
         return axis
 
     @field_validator("gamma")
     @classmethod
     def _gamma_nonnegative(cls, axis: Axis) -> Axis:
-        if axis.array.min() < 0:
-            raise ValueError(f"all values must be >= 0 (got {axis.array.min():g})")
+        if axis.minimum < 0:
+            raise ValueError(f"all values must be >= 0 (got {axis.minimum:g})")
         return axis
 
     @field_validator("branch", mode="before")
@@ -243,7 +248,9 @@ class CampaignSpec(BaseModel):
 
     @property
     def shape(self) -> tuple[int, ...]:
-        return tuple(len(v) for v in self.axes.values())
+        """Sizes in atlas dimension order, from the axis lengths (no array is built: a size check comes first)."""
+        g = self.grid
+        return len(g.branch), len(g.gamma), len(g.h), len(g.c1), len(g.omega)
 
     def to_json_dict(self) -> dict[str, Any]:
         d = self.model_dump(mode="json")

@@ -67,3 +67,20 @@ def int_at_least(name: str, minimum: int):
 
     return parse
 
+
+
+_DURATION_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
+
+
+def duration_arg(text: str) -> float:
+    """An argparse type: a positive duration in seconds from ``90s``, ``30m``, ``12h``, ``30d`` or ``2w``."""
+    t = text.strip().lower()
+    try:
+        if not t or t[-1] not in _DURATION_UNITS:
+            raise ValueError
+        value = float(t[:-1]) * _DURATION_UNITS[t[-1]]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a duration like 90s, 30m, 12h, 30d or 2w (got {text!r})") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive duration (got {text!r})")
+    return value

@@ -216,6 +216,13 @@ def test_auth(svc, alice, bob, root):
         r = sweep("serve", "token", "revoke", "carol", "--state", os.fspath(svc.state))
         assert r.returncode == 0, r.stderr
         assert carol.get("/campaigns").status_code == 401
+    r = sweep("serve", "token", "add", "dave", "--expires", "3s", "--state", os.fspath(svc.state))
+    assert r.returncode == 0, r.stderr
+    with svc.client(r.stdout.strip()) as dave:
+        assert dave.get("/campaigns").status_code == 200
+        time.sleep(3.5)
+        r = dave.get("/campaigns")
+        assert r.status_code == 401 and "expired" in r.json()["detail"]
     for method, path in (("GET", ""), ("GET", "/events"), ("GET", "/summary"), ("GET", "/atlas"),
                          ("POST", "/cancel"), ("POST", "/resubmit"), ("DELETE", "")):
         assert bob.request(method, f"/campaigns/{cid}{path}").status_code == 404, (method, path)

@@ -177,3 +177,40 @@ def test_event_stream_long_poll_and_cancel_command(held):
     assert [i for i, _ in full[:-1]] == [str(n) for n in range(1, total + 1)] and full[-1][1] == "end"
     resumed = stream(**{"Last-Event-ID": "2"})
     assert [i for i, _ in resumed[:-1]] == [str(n) for n in range(3, total + 1)]
+
+
+def test_priority_change_reorders_the_queue(held):
+    with held.client(held.tokens["u6"]) as c, held.client(held.tokens["u7"]) as other:
+        first = c.post("/campaigns", json=tiny_spec(cells=11, h=[0.21])).json()["id"]
+        second = c.post("/campaigns", json=tiny_spec(cells=11, h=[0.22])).json()["id"]
+
+        def mine():
+            return [q["id"] for q in c.get("/queue").json()["queued"] if q["id"] in (first, second)]
+
+        assert mine() == [first, second]  # equal priority: submission order
+        r = c.patch(f"/campaigns/{second}", json={"priority": 5})
+        assert r.status_code == 200 and r.json()["priority"] == 5
+        assert mine() == [second, first]
+        ev = events(c, second)[-1]
+        assert ev["type"] == "priority_changed" and ev["data"] == {"by": "u6", "from": 0, "to": 5}
+        # the CLI client does the same
+        env = child_env(SWEEP_TOKEN=held.tokens["u6"])
+        r = sweep("priority", first, "9", "--server", held.url, env=env)
+        assert r.returncode == 0 and "priority set to 9" in r.stderr, r.stderr
+        assert mine() == [first, second]
+        r = sweep("priority", first, "101", "--server", held.url, env=env)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "PRIORITY" in r.stderr
+        for body, field in (({"priority": 101}, "body.priority"), ({"priority": "high"}, "body.priority"),
+                            ({"priority": 1, "owner": "u7"}, "body.owner"), ({}, "body.priority")):
+            r = c.patch(f"/campaigns/{first}", json=body)
+            assert r.status_code == 422 and r.json()["errors"][0]["field"] == field, (body, r.text)
+        assert other.patch(f"/campaigns/{first}", json={"priority": 50}).status_code == 404
+        assert c.get(f"/campaigns/{first}").json()["priority"] == 9
+        for cid in (first, second):
+            c.post(f"/campaigns/{cid}/cancel")
+            wait_state(c, cid, "cancelled", timeout=10)
+        r = sweep("resubmit", first, "--server", held.url, env=env)
+        assert r.returncode == 0 and "resubmitted" in r.stderr, r.stderr
+        wait_state(c, first, "queued", timeout=10)
+        c.post(f"/campaigns/{first}/cancel")
+        wait_state(c, first, "cancelled", timeout=10)

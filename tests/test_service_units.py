@@ -48,6 +48,43 @@ def test_tokens_are_stored_hashed_and_checked(tmp_path):
         authenticate(db, None)
 
 
+def test_tokens_expire(tmp_path, monkeypatch):
+    import time
+
+    import sweep.service.auth as auth
+
+    db = Database(tmp_path / "s.sqlite")
+    token_id, token = add_token(db, "alice", expires_in=3600)
+    _, forever = add_token(db, "bob")
+    assert authenticate(db, f"Bearer {token}").name == "alice"
+    now = time.time()
+    monkeypatch.setattr(auth.time, "time", lambda: now + 3601)  # an hour and a second later
+    with pytest.raises(AuthError, match=f"token {token_id} expired") as exc:
+        authenticate(db, f"Bearer {token}")
+    assert token not in str(exc.value)
+    assert authenticate(db, f"Bearer {forever}").name == "bob"
+
+
+def test_a_state_file_of_schema_1_is_migrated(tmp_path):
+    path = tmp_path / "s.sqlite"
+    old = sqlite3.connect(path)
+    old.executescript("""
+        CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+        INSERT INTO meta VALUES ('schema_version', '1');
+        CREATE TABLE tokens (id TEXT PRIMARY KEY, user TEXT NOT NULL, hash TEXT NOT NULL UNIQUE,
+                             admin INTEGER NOT NULL DEFAULT 0, created REAL NOT NULL, revoked REAL);""")
+    old.execute("INSERT INTO tokens VALUES ('tok_1', 'alice', ?, 0, 0.0, NULL)", (hash_token("swp_old"),))
+    old.commit()
+    old.close()
+    db = Database(path)
+    assert authenticate(db, "Bearer swp_old").name == "alice"  # an old token still works, without expiry
+    assert db.one("SELECT value FROM meta WHERE key = 'schema_version'")["value"] == "2"
+    db.conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    db.close()
+    with pytest.raises(RuntimeError, match="newer than this sweep"):
+        Database(path)
+
+
 def test_event_numbers_have_no_gaps_across_reopen(tmp_path):
     db = Database(tmp_path / "s.sqlite")
     with db.transaction() as c:

@@ -274,7 +274,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
     router = APIRouter(prefix=API_PREFIX)
 
     # ---- submit
-    @router.post("/campaigns", status_code=201, response_model=m.Campaign, responses=_responses(409, 413, 415, 429),
+    @router.post("/campaigns", status_code=201, response_model=m.Campaign,
+                 responses={200: {"model": m.Campaign, "description": "a replay of an earlier request with the same "
+                                  "`Idempotency-Key` and body: the campaign that request made",
+                                  "headers": {"Location": {"schema": {"type": "string"}}}},
+                            **_responses(409, 413, 415, 429)},
                  summary="submit a campaign (spec as JSON or TOML)",
                  openapi_extra={"requestBody": {"required": True, "content": {
                      "application/json": {"schema": {"$ref": "#/components/schemas/CampaignSpec"},
@@ -424,7 +428,18 @@ def create_app(config: ServiceConfig) -> FastAPI:
         json_cache[row["id"]] = (key, body)
         return body
 
-    # ---- requests: cancel, resubmit, delete
+    # ---- requests: priority, cancel, resubmit, delete
+    @router.patch("/campaigns/{cid}", response_model=m.Campaign, responses=_responses(404),
+                  summary="change a campaign's priority (it orders the owner's queued campaigns)")
+    async def update(cid: str, user: UserDep, change: m.CampaignUpdate) -> m.Campaign:
+        row = visible(cid, user)
+        if change.priority != row["priority"]:
+            db().update(cid, ("priority_changed", {"by": user.name, "from": row["priority"], "to": change.priority}),
+                        priority=change.priority)
+            dispatcher().wake()
+            dispatcher().notify()
+        return campaign_model(db().campaign(cid))
+
     @router.post("/campaigns/{cid}/cancel", status_code=202, response_model=m.Campaign, responses=_responses(404))
     async def cancel(cid: str, user: UserDep) -> m.Campaign:
         row = visible(cid, user)

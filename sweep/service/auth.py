@@ -3,6 +3,8 @@
 A token is ``swp_`` + 32 random bytes (urlsafe base64): too much entropy to guess, so a fast hash is
 enough and no salt is needed. The service compares the hash of the presented token with every active
 token's hash by :func:`hmac.compare_digest`, so the time taken does not depend on how much matched.
+A token may carry an expiry (``sweep serve token add USER --expires 30d``); past it, it is refused (401)
+with a message that names the token's id, never the token.
 
 While no token was ever added, the service runs open on a loopback address (every request is the admin
 user ``local``); it refuses a non-loopback bind until a token has been added.
@@ -13,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import time
 from dataclasses import dataclass
 
 from sweep.service.db import Database
@@ -43,11 +46,12 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def add_token(db: Database, user: str, admin: bool = False) -> tuple[str, str]:
-    """Create a token for ``user``; returns (token id, token). Only the hash is stored."""
+def add_token(db: Database, user: str, admin: bool = False, expires_in: float | None = None) -> tuple[str, str]:
+    """Create a token for ``user``, valid for ``expires_in`` seconds (None: until revoked); returns
+    (token id, token). Only the hash is stored."""
     token = new_token()
     token_id = "tok_" + secrets.token_hex(4)
-    db.add_token(token_id, user, hash_token(token), admin)
+    db.add_token(token_id, user, hash_token(token), admin, None if expires_in is None else time.time() + expires_in)
     return token_id, token
 
 
@@ -68,4 +72,13 @@ def authenticate(db: Database, authorization: str | None) -> User:
             found = row
     if found is None:
         raise AuthError("invalid or revoked token")
+    if found["expires"] is not None and found["expires"] <= time.time():
+        raise AuthError(f"token {found['id']} expired at {_utc(found['expires'])} (ask for a new one: "
+                        f"`sweep serve token add`)")
     return User(found["user"], bool(found["admin"]))
+
+
+def _utc(t: float) -> str:
+    import datetime as dt
+
+    return dt.datetime.fromtimestamp(t, dt.UTC).isoformat(timespec="seconds")

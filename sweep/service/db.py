@@ -25,13 +25,13 @@ __all__ = ["Database", "ACTIVE", "TERMINAL", "STATES"]
 STATES = ("queued", "running", "cancelling", "succeeded", "failed", "cancelled")
 ACTIVE = ("queued", "running", "cancelling")
 TERMINAL = ("succeeded", "failed", "cancelled")
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: tokens.expires
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS tokens (
     id TEXT PRIMARY KEY, user TEXT NOT NULL, hash TEXT NOT NULL UNIQUE, admin INTEGER NOT NULL DEFAULT 0,
-    created REAL NOT NULL, revoked REAL);
+    created REAL NOT NULL, revoked REAL, expires REAL);
 CREATE TABLE IF NOT EXISTS campaigns (
     number INTEGER PRIMARY KEY AUTOINCREMENT,
     id TEXT NOT NULL UNIQUE,
@@ -91,6 +91,18 @@ class Database:
             self.conn.executescript(_SCHEMA)
         with self.transaction() as c:
             c.execute("INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            self._migrate(c)
+
+    @staticmethod
+    def _migrate(c: sqlite3.Connection) -> None:
+        """Bring a state file of an older version up to :data:`SCHEMA_VERSION` (additive changes only)."""
+        version = int(c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+        if version > SCHEMA_VERSION:
+            raise RuntimeError(f"the state file is of schema version {version}, newer than this sweep "
+                               f"({SCHEMA_VERSION}); upgrade sweep")
+        if version < 2 and "expires" not in {r[1] for r in c.execute("PRAGMA table_info(tokens)")}:
+            c.execute("ALTER TABLE tokens ADD COLUMN expires REAL")
+        c.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
 
     def close(self) -> None:
         with self._lock:
@@ -117,10 +129,10 @@ class Database:
         return rows[0] if rows else None
 
     # ---------------------------------------------------------------- tokens
-    def add_token(self, token_id: str, user: str, token_hash: str, admin: bool) -> None:
+    def add_token(self, token_id: str, user: str, token_hash: str, admin: bool, expires: float | None = None) -> None:
         with self.transaction() as c:
-            c.execute("INSERT INTO tokens (id, user, hash, admin, created) VALUES (?, ?, ?, ?, ?)",
-                      (token_id, user, token_hash, int(admin), time.time()))
+            c.execute("INSERT INTO tokens (id, user, hash, admin, created, expires) VALUES (?, ?, ?, ?, ?, ?)",
+                      (token_id, user, token_hash, int(admin), time.time(), expires))
 
     def revoke_tokens(self, name_or_id: str) -> int:
         with self.transaction() as c:
@@ -129,16 +141,18 @@ class Database:
             return cur.rowcount
 
     def active_tokens(self) -> list[dict[str, Any]]:
-        """The active tokens, re-read only when the database changed (``PRAGMA data_version`` sees commits of
-        other processes, such as ``sweep serve token revoke``; ``total_changes`` sees this connection's)."""
+        """The tokens not revoked (expired ones included: :func:`~sweep.service.auth.authenticate` checks
+        ``expires``), re-read only when the database changed (``PRAGMA data_version`` sees commits of other
+        processes, such as ``sweep serve token revoke``; ``total_changes`` sees this connection's)."""
         with self._lock:
             version = (self.conn.execute("PRAGMA data_version").fetchone()[0], self.conn.total_changes)
             if self._tokens is None or self._tokens[0] != version:
-                self._tokens = (version, self.query("SELECT id, user, hash, admin FROM tokens WHERE revoked IS NULL"))
+                self._tokens = (version, self.query("SELECT id, user, hash, admin, expires FROM tokens "
+                                                     "WHERE revoked IS NULL"))
             return self._tokens[1]
 
     def all_tokens(self) -> list[dict[str, Any]]:
-        return self.query("SELECT id, user, admin, created, revoked FROM tokens ORDER BY created")
+        return self.query("SELECT id, user, admin, created, revoked, expires FROM tokens ORDER BY created")
 
     def has_tokens(self, *, ever: bool = False) -> bool:
         """Any active token (``ever``: any token at all, also revoked ones)."""

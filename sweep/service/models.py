@@ -11,8 +11,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["State", "Progress", "Campaign", "CampaignPage", "Event", "EventPage", "QueueEntry", "Queue", "Caps",
-           "SchedulerHealth", "Health", "Version", "SummaryRow", "Summary", "AtlasInfo", "FieldError", "Problem"]
+__all__ = ["State", "Progress", "Campaign", "CampaignUpdate", "CampaignPage", "Event", "EventPage", "QueueEntry",
+           "Queue", "Caps", "SchedulerHealth", "Health", "Version", "SummaryRow", "Summary", "AtlasInfo",
+           "FieldError", "Problem"]
 
 State = Literal["queued", "running", "cancelling", "succeeded", "failed", "cancelled"]
 
@@ -47,6 +48,13 @@ class Campaign(BaseModel):
     progress: Progress
     seq: int = Field(description="number of its last event (for long polls and event streams)")
     links: dict[str, str]
+
+
+class CampaignUpdate(BaseModel):
+    """``PATCH /campaigns/{id}``: what may change after a submission."""
+
+    model_config = ConfigDict(extra="forbid")
+    priority: int = Field(ge=-100, le=100, description="higher starts first among its owner's queued campaigns")
 
 
 class CampaignPage(BaseModel):
