@@ -3,6 +3,8 @@ response conforms to the schema (status code, content type, headers, body)."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
@@ -21,6 +23,9 @@ from tests.test_service_support import Service, add_token, free_port, tiny_spec
 def _toml(ctx, value) -> bytes:  # a TOML body is text (generated strings, or the schema's example)
     return value.encode() if isinstance(value, str) else str(value).encode()
 
+
+# CI runs a fixed sequence of cases (reproducible); SWEEP_FUZZ_RANDOM=1 explores new ones on every run
+DERANDOMIZE = not os.environ.get("SWEEP_FUZZ_RANDOM")
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
           response_schema_conformance]
@@ -60,7 +65,8 @@ def test_api_conforms_to_its_schema(api_schema, fuzz_service):
     submits: list[int] = []
     for operation in operations:
         @given(case=operation.as_strategy())
-        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None,
+                  derandomize=DERANDOMIZE)
         def check(case):
             response = case.call_and_validate(headers=headers, checks=CHECKS)
             if case.method == "POST" and case.path == "/v1/campaigns":
@@ -69,7 +75,8 @@ def test_api_conforms_to_its_schema(api_schema, fuzz_service):
         check()
         for strategy in operation.get_strategies_from_examples():  # the schema's own examples
             @given(case=strategy)
-            @settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+            @settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), database=None,
+                  derandomize=DERANDOMIZE)
             def check_example(case):
                 response = case.call_and_validate(headers=headers, checks=CHECKS)
                 if case.method == "POST" and case.path == "/v1/campaigns":
