@@ -1,14 +1,16 @@
 """The service under read load: p99 latency of 100 concurrent `GET /v1/campaigns/{id}` while a campaign runs,
 and that campaign's throughput against the same campaign with no requests.
 
-    python tests/benchmarks/bench_service.py [--repeat 2] [--c1 48] [--burst 100] [--interval 1.0]
+    python tests/benchmarks/bench_service.py [--repeat 2] [--c1 192] [--burst 100] [--interval 1.0]
 
 One `sweep serve` (embedded LocalCluster, 2 worker processes) on 127.0.0.1 in a temporary state
 directory. Each repetition runs the campaign twice from an empty atlas (DELETE ?purge_atlas=true in
 between): once quiet, once while a load process sends bursts of ``--burst`` concurrent GETs every
 ``--interval`` seconds (one kept-alive connection per request, a raw asyncio client). Throughput = points / (last unit
 event - first progress event) of the run, from the service's own event log. Targets (the issue): p99
-under 50 ms, loaded throughput within 5 % of quiet. Prints one JSON object.
+under 50 ms, loaded throughput within 5 % of quiet. On one machine the load generator shares the cores
+with the workers, so each run also reports the CPU share the service process and the load generator
+took (cpu_share_*): the loss a loaded run cannot avoid. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def _load(port: int, token: str, cid: str, burst: int, interval: float, stop, ou
             await asyncio.sleep(max(interval - (time.perf_counter() - t0), 0))
         for _, w in conns:
             w.close()
-        out.put(latencies)
+        out.put((latencies, time.process_time()))
 
     asyncio.run(main())
 
@@ -84,10 +86,15 @@ def _throughput(client: httpx.Client, cid: str) -> tuple[float, int]:
 
 def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: bool, burst: int,
              interval: float) -> dict:
+    import psutil
+
+    server = psutil.Process(svc.proc.pid)
+    cpu0, t0 = sum(server.cpu_times()[:2]), time.perf_counter()
     r = client.post("/campaigns", json=spec)
     r.raise_for_status()
     cid = r.json()["id"]
     latencies: list[float] = []
+    load_cpu = 0.0
     proc = None
     if load:
         ctx = mp.get_context("spawn")
@@ -99,11 +106,16 @@ def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: b
     finally:
         if proc is not None:
             stop.set()
-            latencies = out.get(timeout=60)
+            latencies, load_cpu = out.get(timeout=60)
             proc.join(timeout=30)
+    wall = time.perf_counter() - t0
+    server_cpu = sum(server.cpu_times()[:2]) - cpu0  # the service process only (its workers are children)
     rate, points = _throughput(client, cid)
     client.delete(f"/campaigns/{cid}", params={"purge_atlas": "true"}).raise_for_status()
-    res = {"load": load, "points": points, "points_per_second": rate}
+    # the share of the machine's cores that the service process and the load generator took from the workers
+    res = {"load": load, "points": points, "points_per_second": rate,
+           "cpu_share_service": server_cpu / (wall * os.cpu_count()),
+           "cpu_share_load": load_cpu / (wall * os.cpu_count())}
     if latencies:
         lat = np.asarray(latencies) * 1000
         res.update(requests=len(lat), p50_ms=float(np.percentile(lat, 50)), p99_ms=float(np.percentile(lat, 99)),
@@ -114,7 +126,7 @@ def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: b
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--c1", type=int, default=48, help="c1 values (the campaign's size: 2 x c1 x 40 points)")
+    ap.add_argument("--c1", type=int, default=192, help="c1 values (the campaign's size: 2 x c1 x 40 points)")
     ap.add_argument("--burst", type=int, default=100)
     ap.add_argument("--interval", type=float, default=1.0)
     args = ap.parse_args()
@@ -135,6 +147,8 @@ def main() -> None:
             svc.stop()
     quiet = [r["points_per_second"] for r in runs if not r["load"]]
     loaded = [r for r in runs if r["load"]]
+    # each loaded run against the quiet run just before it (the machine's own load drifts between pairs)
+    pair_ratios = [lo["points_per_second"] / q for lo, q in zip(loaded, quiet, strict=True)]
     pooled = np.concatenate([r.pop("_latencies_ms") for r in loaded])
     print(json.dumps({
         "warmup_points_per_second": warm["points_per_second"],
@@ -142,6 +156,8 @@ def main() -> None:
         "quiet_points_per_second": float(np.mean(quiet)),
         "loaded_points_per_second": float(np.mean([r["points_per_second"] for r in loaded])),
         "throughput_ratio": float(np.mean([r["points_per_second"] for r in loaded]) / np.mean(quiet)),
+        "pair_ratios": pair_ratios,
+        "median_pair_ratio": float(np.median(pair_ratios)),
         "p50_ms": float(np.percentile(pooled, 50)),  # over every request of every loaded run
         "p99_ms": float(np.percentile(pooled, 99)),
         "worst_run_p99_ms": float(max(r["p99_ms"] for r in loaded)),
