@@ -1,5 +1,7 @@
 """`kill -9` of the service mid-campaign, restart on the same state directory: the campaign resumes from its
-atlas, only the missing units are computed, the atlas equals the reference, the events have no gaps."""
+atlas, only the missing units are computed, the atlas equals the reference, the events have no gaps; the
+embedded scheduler and workers do not outlive the killed service. Killing the embedded scheduler: the
+service starts a new cluster and the campaign finishes."""
 
 from __future__ import annotations
 
@@ -16,8 +18,34 @@ from tests.test_service_support import (
     events,
     reference_atlas,
     tiny_spec,
+    wait_for,
     wait_state,
 )
+
+
+def cluster_processes(state):
+    """The embedded cluster's processes of the service on ``state`` (their command lines name its directory)."""
+    import psutil
+
+    marker = str(state / "cluster")
+    out = []
+    for p in psutil.process_iter(["cmdline"]):
+        if any(marker in arg for arg in p.info["cmdline"] or ()):
+            out.append(p)
+    return out
+
+
+def alive(procs) -> list:
+    import psutil
+
+    left = []
+    for p in procs:
+        try:
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
+                left.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return left
 
 pytestmark = [pytest.mark.slow, pytest.mark.cluster]
 
@@ -46,9 +74,12 @@ def test_kill9_mid_campaign_resumes_only_missing_units(tmp_path):
             while len([e for e in events(c, cid) if e["type"] == "unit"]) < 4:
                 assert time.monotonic() - t0 < 120, "the campaign did not progress"
                 time.sleep(0.1)
+        cluster = cluster_processes(state)
+        assert len(cluster) >= 2, "the embedded scheduler and workers run in processes of their own"
         svc.kill9()
         done_at_kill = committed_units(spec, store)
         assert 4 <= len(done_at_kill) < total, "kill the service mid-campaign"
+        wait_for(lambda: alive(cluster), lambda left: not left, 30)  # the cluster does not outlive the service
 
         svc.start()
         with svc.client(token) as c:
@@ -67,3 +98,37 @@ def test_kill9_mid_campaign_resumes_only_missing_units(tmp_path):
         assert_atlas_equal(store, reference_atlas(spec))
     finally:
         svc.stop()
+
+
+def test_a_dead_embedded_scheduler_is_started_again(tmp_path):
+    import os
+    import signal
+
+    state = tmp_path / "state"
+    token = add_token(state, "alice")
+    spec = slow_spec()
+    store = state / "atlases" / f"{spec_hash(parse_spec(spec))}.zarr"
+    svc = Service(state, "--workers", "2")
+    try:
+        svc.start()
+        with svc.client(token) as c:
+            cid = c.post("/campaigns", json=spec).json()["id"]
+            t0 = time.monotonic()
+            while len([e for e in events(c, cid) if e["type"] == "unit"]) < 3:
+                assert time.monotonic() - t0 < 120, "the campaign did not progress"
+                time.sleep(0.1)
+            scheduler = [p for p in cluster_processes(state) if "dask_scheduler" in " ".join(p.cmdline())]
+            assert len(scheduler) == 1
+            os.kill(scheduler[0].pid, signal.SIGKILL)
+            camp = wait_state(c, cid, "succeeded", timeout=240)
+            evs = events(c, cid)
+            health = c.get("/health").json()
+        states = [e["data"]["state"] for e in evs if e["type"] == "state"]
+        assert states == ["running", "queued", "running", "succeeded"], states
+        assert health["status"] == "ok" and health["scheduler"]["reconnects"] >= 2
+        assert "embedded dask cluster died" in svc.log()
+        assert camp["progress"]["units_failed"] == 0
+        assert_atlas_equal(store, reference_atlas(spec))
+    finally:
+        svc.stop()
+    assert not alive(cluster_processes(state))

@@ -121,9 +121,18 @@ class Service:
     def stop(self) -> None:
         if self.proc is not None:
             stop_process(self.proc)
+        # the embedded cluster has sessions of its own and dies with the service; make sure, so that a
+        # failed test leaves no process behind
+        import psutil
+
+        marker = str(self.state / "cluster")
+        for p in psutil.process_iter(["cmdline"]):
+            if any(marker in arg for arg in p.info["cmdline"] or ()):
+                with contextlib.suppress(psutil.Error):
+                    p.kill()
 
     def kill9(self) -> None:
-        """SIGKILL the service and its embedded cluster (its whole session) and wait for it."""
+        """SIGKILL the service (its session; the embedded cluster's processes must follow on their own)."""
         kill_group(self.proc)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.wait(timeout=10)

@@ -13,7 +13,8 @@ second:
 3. starts queued campaigns while the scheduler is connected, up to the global cap on running
    campaigns and each user's cap, in fair-share order (:func:`fair_order`).
 
-A second task keeps the dask client: it connects (an embedded LocalCluster by default), checks the
+A second task keeps the dask client: it connects (to an embedded cluster of its own by default:
+:class:`sweep.service.cluster.EmbeddedCluster`, started again if it dies), checks the
 client's status and a heartbeat, and on a loss aborts the runs (their campaigns go back to the queue)
 and reconnects with exponential backoff.
 """
@@ -24,7 +25,6 @@ import asyncio
 import contextlib
 import json
 import logging
-import os
 import time
 from collections import Counter
 from collections.abc import Iterable
@@ -156,19 +156,24 @@ class Dispatcher:
     async def _connect(self) -> None:
         from distributed import Client
 
-        if self.config.scheduler is None and self.cluster is None:
-            from sweep.runner import make_local_cluster
+        if self.config.scheduler is None:
+            from sweep.service.cluster import EmbeddedCluster
 
-            self.cluster = await asyncio.to_thread(make_local_cluster, self.config.workers,
-                                                   dashboard_address=None)
+            if self.cluster is not None and not self.cluster.alive():
+                log.warning("the embedded dask cluster died (logs in %s); starting a new one",
+                            self.cluster.directory)
+                await asyncio.to_thread(self.cluster.close, 5)
+                self.cluster = None
+            if self.cluster is None:
+                self.cluster = EmbeddedCluster(self.config.state_dir / "cluster", self.config.workers,
+                                               worker_nice=self.config.worker_nice)
+                await self.cluster.start()
         address = self.config.scheduler or self.cluster.scheduler_address
         self.health["address"] = address
         self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False),
                                              15)
-        if self.cluster is not None and self.config.worker_nice:
-            # the embedded workers share this machine's cores with the API: let the API go first
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self.client.run(os.nice, self.config.worker_nice), 10)
+        if self.cluster is not None:  # our own workers: they come up with the scheduler
+            await self.client.wait_for_workers(self.cluster.n_workers, timeout=60)
         await self._heartbeat()
 
     async def _heartbeat(self) -> None:

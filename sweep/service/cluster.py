@@ -1,0 +1,131 @@
+"""The service's embedded dask cluster: a ``dask scheduler`` and a ``dask worker`` process of its own.
+
+``sweep run`` embeds a LocalCluster, whose scheduler runs in a thread of the driver. The service does
+not: its process serves HTTP, and a scheduler in it competes with the event loop for the GIL (every
+task transition is pure Python). Measured with ``tests/benchmarks/bench_service.py``: the service
+process took 12 % of the machine with the scheduler inside it and 5.5 % without, and the p99 of 100
+concurrent polls fell accordingly. So the service starts the two processes itself:
+
+- ``python -m distributed.cli.dask_scheduler`` on 127.0.0.1, a random port, no dashboard, its address
+  read from a scheduler file in the state directory;
+- ``python -m distributed.cli.dask_worker ADDRESS --nworkers N --nthreads 1`` (one worker process per
+  core by default, BLAS threads 1), at nice ``worker_nice`` so that the API answers first.
+
+Both are in their own session (a Ctrl-C in the service's terminal reaches only the service, which then
+stops them) and, on Linux, get SIGTERM from the kernel when the service dies, even by ``kill -9``
+(``PR_SET_PDEATHSIG``), so no orphan keeps computing. If either dies, :meth:`alive` says so and the
+dispatcher starts a new pair (the campaigns go back to the queue meanwhile, as for any lost scheduler).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sweep.errors import ClusterError
+from sweep.runner import BLAS_ENV
+
+__all__ = ["EmbeddedCluster"]
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _prctl():
+    """libc's prctl, resolved in the parent (the child, between fork and exec, must not import or load)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except Exception:
+        return None
+
+
+def _child_setup(prctl, nice: int) -> None:
+    """In the child, before exec: die with the parent (Linux), and lower the priority."""
+    if prctl is not None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if nice:
+        os.nice(nice)
+
+
+class EmbeddedCluster:
+    def __init__(self, directory: Path, workers: int | None = None, *, worker_nice: int = 10):
+        self.directory = Path(directory)
+        self.n_workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                     else os.cpu_count()) or 1
+        self.worker_nice = worker_nice
+        self.scheduler: subprocess.Popen | None = None
+        self.workers: subprocess.Popen | None = None
+        self.scheduler_address: str | None = None
+
+    def _spawn(self, args: list[str], log_name: str, nice: int) -> subprocess.Popen:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_DISTRIBUTED__")}
+        env.update(BLAS_ENV, PYTHONWARNINGS="ignore")
+        prctl = _prctl()
+        with open(self.directory / log_name, "ab") as log:
+            return subprocess.Popen([sys.executable, "-m", *args], stdin=subprocess.DEVNULL, stdout=log,
+                                    stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                    preexec_fn=lambda: _child_setup(prctl, nice))
+
+    async def start(self, timeout: float = 60.0) -> EmbeddedCluster:
+        """Start the scheduler, wait for its address, start the workers (they register on their own).
+
+        A coroutine on purpose: the processes are spawned from the event loop's thread, which lives as
+        long as the service (``PR_SET_PDEATHSIG`` fires when the *thread* that forked a child exits)."""
+        import asyncio
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        sched_file = self.directory / "scheduler.json"
+        sched_file.unlink(missing_ok=True)
+        self.scheduler = self._spawn(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                                      "--no-dashboard", "--scheduler-file", os.fspath(sched_file)],
+                                     "scheduler.log", 0)
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.scheduler.poll() is not None:
+                raise ClusterError(f"the embedded dask scheduler exited with {self.scheduler.returncode} "
+                                   f"(see {self.directory / 'scheduler.log'})")
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                self.scheduler_address = json.loads(sched_file.read_text())["address"]
+                break
+            if time.monotonic() > deadline:
+                self.close()
+                raise ClusterError(f"the embedded dask scheduler did not start in {timeout:g} s")
+            await asyncio.sleep(0.05)
+        self.workers = self._spawn(["distributed.cli.dask_worker", self.scheduler_address, "--nworkers",
+                                    str(self.n_workers), "--nthreads", "1", "--no-dashboard", "--death-timeout", "60",
+                                    "--local-directory", os.fspath(self.directory / "workers")],
+                                   "workers.log", self.worker_nice)
+        return self
+
+    def alive(self) -> bool:
+        return all(p is not None and p.poll() is None for p in (self.scheduler, self.workers))
+
+    def pids(self) -> list[int]:
+        return [p.pid for p in (self.scheduler, self.workers) if p is not None]
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the workers, then the scheduler (SIGTERM, then SIGKILL of each session after ``timeout``)."""
+        for proc in (self.workers, self.scheduler):
+            if proc is None:
+                continue
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.terminate()
+                try:
+                    proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    pass
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)  # nannies and workers left in its session, if any
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(5)
+        self.workers = self.scheduler = None
