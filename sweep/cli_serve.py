@@ -63,7 +63,7 @@ def register(subparsers) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scheduler", metavar="ADDRESS", help="a running dask scheduler (default: an embedded cluster)")
     g.add_argument("--workers", type=int_at_least("--workers", 0), metavar="N",
-                   help="workers of the embedded LocalCluster (default: one per core)")
+                   help="workers of the embedded cluster (default: one per core)")
     p.add_argument("--max-running", type=int_at_least("--max-running", 0), default=d.max_running,
                    help=f"campaigns running at once, all users (default {d.max_running}; 0 holds the queue)")
     p.add_argument("--user-max-queued", type=int_at_least("--user-max-queued", 0), default=d.user_max_queued,

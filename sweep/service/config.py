@@ -21,7 +21,7 @@ class ServiceConfig:
     state_dir: Path
     host: str = "127.0.0.1"
     port: int = 8750
-    scheduler: str | None = None  # a dask scheduler address; None: an embedded LocalCluster
+    scheduler: str | None = None  # a dask scheduler address; None: an embedded cluster (sweep.service.cluster)
     workers: int | None = None  # workers of the embedded cluster (default: one per core)
     max_running: int = 2  # campaigns running at once, all users (0 holds the queue)
     user_max_queued: int = 10  # queued campaigns per user
