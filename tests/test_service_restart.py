@@ -77,9 +77,10 @@ def test_kill9_mid_campaign_resumes_only_missing_units(tmp_path):
         cluster = cluster_processes(state)
         assert len(cluster) >= 2, "the embedded scheduler and workers run in processes of their own"
         svc.kill9()
+        wait_for(lambda: alive(cluster), lambda left: not left, 30)  # the cluster does not outlive the service
+        # (a unit in flight may still have committed as its worker stopped: the lock was still its run's)
         done_at_kill = committed_units(spec, store)
         assert 4 <= len(done_at_kill) < total, "kill the service mid-campaign"
-        wait_for(lambda: alive(cluster), lambda left: not left, 30)  # the cluster does not outlive the service
 
         svc.start()
         with svc.client(token) as c:

@@ -54,6 +54,13 @@ def _child_setup(prctl, nice: int) -> None:
         prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
     if nice:
         os.nice(nice)
+        # with autogroup scheduling (Linux, the default on desktops and many VMs), a new session is a
+        # group of its own and a process's nice value only ranks it within its group: lower the group too
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except OSError:
+            pass
 
 
 class EmbeddedCluster:
