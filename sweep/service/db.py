@@ -5,8 +5,11 @@ requests, cached progress), ``events`` (per campaign, numbered 1, 2, 3, ... with
 taken in the same transaction as the change it records, so a killed service never skips or repeats
 one) and ``idempotency`` (``Idempotency-Key`` -> campaign, per owner).
 
-The service process uses one connection from its event loop; ``sweep serve token ...`` opens its own
-(``busy_timeout`` makes it wait for the service's short transactions, never fail).
+The service process writes through one connection and reads through a second one: in WAL mode a
+reader never waits for a writer, so a poll on the event loop does not stall while a commit of a unit's
+progress waits for its fsync in a thread (a disk busy with atlas writes can take 50-100 ms for one).
+``sweep serve token ...`` opens its own (``busy_timeout`` makes it wait for the service's short
+transactions, never fail).
 """
 
 from __future__ import annotations
@@ -77,8 +80,9 @@ class Database:
     def __init__(self, path: Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.RLock()
-        self._tokens: tuple[tuple[int, int], list[dict[str, Any]]] | None = None
+        self._lock = threading.RLock()  # the writer connection
+        self._read_lock = threading.Lock()  # the reader connection
+        self._tokens: tuple[int, list[dict[str, Any]]] | None = None
         self.conn = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
         self.conn.row_factory = sqlite3.Row
         self.conn.execute("PRAGMA busy_timeout = 30000")
@@ -92,6 +96,10 @@ class Database:
         with self.transaction() as c:
             c.execute("INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
             self._migrate(c)
+        self.reader = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
+        self.reader.row_factory = sqlite3.Row
+        self.reader.execute("PRAGMA busy_timeout = 30000")
+        self.reader.execute("PRAGMA query_only = ON")
 
     @staticmethod
     def _migrate(c: sqlite3.Connection) -> None:
@@ -105,6 +113,8 @@ class Database:
         c.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
 
     def close(self) -> None:
+        with self._read_lock:
+            self.reader.close()
         with self._lock:
             self.conn.close()
 
@@ -121,8 +131,10 @@ class Database:
             self.conn.execute("COMMIT")
 
     def query(self, sql: str, params: tuple | dict = ()) -> list[dict[str, Any]]:
-        with self._lock:
-            return [dict(r) for r in self.conn.execute(sql, params).fetchall()]
+        """A read, through the reader connection: it sees every committed transaction and waits for none.
+        (Reads inside a write transaction go through that transaction's connection.)"""
+        with self._read_lock:
+            return [dict(r) for r in self.reader.execute(sql, params).fetchall()]
 
     def one(self, sql: str, params: tuple | dict = ()) -> dict[str, Any] | None:
         rows = self.query(sql, params)
@@ -142,14 +154,14 @@ class Database:
 
     def active_tokens(self) -> list[dict[str, Any]]:
         """The tokens not revoked (expired ones included: :func:`~sweep.service.auth.authenticate` checks
-        ``expires``), re-read only when the database changed (``PRAGMA data_version`` sees commits of other
-        processes, such as ``sweep serve token revoke``; ``total_changes`` sees this connection's)."""
-        with self._lock:
-            version = (self.conn.execute("PRAGMA data_version").fetchone()[0], self.conn.total_changes)
-            if self._tokens is None or self._tokens[0] != version:
-                self._tokens = (version, self.query("SELECT id, user, hash, admin, expires FROM tokens "
-                                                     "WHERE revoked IS NULL"))
-            return self._tokens[1]
+        ``expires``), re-read only when the database changed (the reader's ``PRAGMA data_version`` moves
+        with every commit of another connection: the service's writer, or ``sweep serve token revoke``)."""
+        with self._read_lock:
+            version = self.reader.execute("PRAGMA data_version").fetchone()[0]
+        if self._tokens is None or self._tokens[0] != version:
+            self._tokens = (version, self.query("SELECT id, user, hash, admin, expires FROM tokens "
+                                                 "WHERE revoked IS NULL"))
+        return self._tokens[1]
 
     def all_tokens(self) -> list[dict[str, Any]]:
         return self.query("SELECT id, user, admin, created, revoked, expires FROM tokens ORDER BY created")

@@ -325,13 +325,15 @@ class Dispatcher:
             self.db.update(cid, ("progress", counts), **counts)
             self.notify()
 
-        def on_unit(res, counts: dict[str, int]) -> None:
+        async def on_unit(res, counts: dict[str, int]) -> None:
             nonlocal run_points
             run_points += res.points
             data = {"unit": res.unit.name, "points": res.points, "failed": res.failed, **counts}
             if res.error:
                 data["error"] = res.error[:300]
-            self.db.update(cid, ("unit", data), run_points=run_points, **counts)
+            # the durable commit (an fsync) in a thread: the event loop keeps answering meanwhile; the
+            # driver awaits it, so the unit events keep their order
+            await asyncio.to_thread(self.db.update, cid, ("unit", data), run_points=run_points, **counts)
             self.notify()
 
         await asyncio.sleep(0)  # let _launch register the run

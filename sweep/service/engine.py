@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import logging
 import os
 import time
@@ -74,8 +75,11 @@ def read_counts(spec: CampaignSpec, path: Path) -> dict[str, int] | None:
 async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, abort: asyncio.Event,
                 cancel_timeout: float, retry_failed: bool = False,
                 on_prepared: Callable[[dict[str, int]], None] | None = None,
-                on_unit: Callable[[UnitResult, dict[str, Any]], None] | None = None) -> RunOutcome:
-    """Compute the pending units of ``spec`` into the atlas at ``path`` on the asynchronous ``client``."""
+                on_unit: Callable[[UnitResult, dict[str, Any]], Any] | None = None) -> RunOutcome:
+    """Compute the pending units of ``spec`` into the atlas at ``path`` on the asynchronous ``client``.
+
+    ``on_unit(result, counts)`` is called after each committed unit, in order; it may be a coroutine
+    function (awaited before the next unit is handled)."""
     campaign = Campaign(spec.with_store(os.fspath(path)), retry_failed=retry_failed, progress=False,
                         say=lambda msg: log.info("%s: %s", path.name, msg))
     await asyncio.to_thread(campaign.prepare)
@@ -203,7 +207,9 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                     counts["units_failed"] += 1
                     counts["points_failed"] += res.points
                 if on_unit is not None:
-                    on_unit(res, dict(counts))
+                    done = on_unit(res, dict(counts))
+                    if inspect.isawaitable(done):
+                        await done
             else:  # cancelled: not committed, it stays pending
                 uncommitted += 1
                 if not (forced or abort.is_set()):
