@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import gc
 import hashlib
 import json
 import logging
@@ -215,6 +216,16 @@ def _responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
+def _preload() -> None:
+    """Import what the first campaign would import (dask.array, xarray, zarr, the numerics): once, at start."""
+    import dask.array  # noqa: F401
+    import xarray  # noqa: F401
+    import zarr  # noqa: F401
+
+    import sweep.store  # noqa: F401
+    import workers.states  # noqa: F401
+
+
 def create_app(config: ServiceConfig) -> FastAPI:
     db_holder: dict[str, Any] = {}
     json_cache: dict[str, tuple[tuple, bytes]] = {}
@@ -227,6 +238,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
         db_holder.update(db=db, dispatcher=dispatcher)
         app.state.db, app.state.dispatcher = db, dispatcher
         await dispatcher.start()
+        await asyncio.to_thread(_preload)
+        # what exists now (the imported modules, the app, the client) lives as long as the service: out of
+        # the collector's reach, a full collection no longer walks it (gen-2 pauses of 100-140 ms before)
+        gc.collect()
+        gc.freeze()
         log.info("serving on http://%s:%d%s (state %s)", config.host, config.port, API_PREFIX, config.state_dir)
         try:
             yield
