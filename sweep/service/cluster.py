@@ -13,7 +13,9 @@ concurrent polls fell accordingly. So the service starts the two processes itsel
 
 Both are in their own session (a Ctrl-C in the service's terminal reaches only the service, which then
 stops them) and, on Linux, get SIGTERM from the kernel when the service dies, even by ``kill -9``
-(``PR_SET_PDEATHSIG``), so no orphan keeps computing. If either dies, :meth:`alive` says so and the
+(``PR_SET_PDEATHSIG``, asked for by the child before it execs), so no orphan keeps computing. The
+workers' session also gets the lower priority (its autogroup), or their nice value would rank nothing
+against the service. If either dies, :meth:`alive` says so and the
 dispatcher starts a new pair (the campaigns go back to the queue meanwhile, as for any lost scheduler).
 """
 
@@ -33,34 +35,30 @@ from sweep.runner import BLAS_ENV
 
 __all__ = ["EmbeddedCluster"]
 
-_PR_SET_PDEATHSIG = 1
-
-
-def _prctl():
-    """libc's prctl, resolved in the parent (the child, between fork and exec, must not import or load)."""
-    if not sys.platform.startswith("linux"):
-        return None
+# Run in the child as ``python -c _LAUNCH PARENT_PID NICE MODULE ARGS...``: it asks the kernel for SIGTERM
+# when the parent dies, lowers its priority, then execs the module. Done in the child's own interpreter,
+# not in a ``preexec_fn`` (which is not safe in a process with threads, as the service is).
+_LAUNCH = """
+import ctypes, os, sys
+parent, nice = int(sys.argv[1]), int(sys.argv[2])
+if sys.platform.startswith("linux"):
     try:
-        import ctypes
-
-        return ctypes.CDLL(None, use_errno=True).prctl
+        ctypes.CDLL(None, use_errno=True).prctl(1, 15, 0, 0, 0)  # PR_SET_PDEATHSIG, SIGTERM (kept across exec)
     except Exception:
-        return None
-
-
-def _child_setup(prctl, nice: int) -> None:
-    """In the child, before exec: die with the parent (Linux), and lower the priority."""
-    if prctl is not None:
-        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-    if nice:
-        os.nice(nice)
-        # with autogroup scheduling (Linux, the default on desktops and many VMs), a new session is a
-        # group of its own and a process's nice value only ranks it within its group: lower the group too
-        try:
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
-        except OSError:
-            pass
+        pass
+    if os.getppid() != parent:  # the service died before the line above: do not start
+        sys.exit(1)
+if nice:
+    os.nice(nice)
+    # with autogroup scheduling (Linux), a new session is a scheduling group of its own and a nice value
+    # only ranks a process within its group: lower the group too
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
+os.execv(sys.executable, [sys.executable, "-m", *sys.argv[3:]])
+"""
 
 
 class EmbeddedCluster:
@@ -76,11 +74,10 @@ class EmbeddedCluster:
     def _spawn(self, args: list[str], log_name: str, nice: int) -> subprocess.Popen:
         env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_DISTRIBUTED__")}
         env.update(BLAS_ENV, PYTHONWARNINGS="ignore")
-        prctl = _prctl()
         with open(self.directory / log_name, "ab") as log:
-            return subprocess.Popen([sys.executable, "-m", *args], stdin=subprocess.DEVNULL, stdout=log,
-                                    stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                    preexec_fn=lambda: _child_setup(prctl, nice))
+            return subprocess.Popen([sys.executable, "-c", _LAUNCH, str(os.getpid()), str(nice), *args],
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                    start_new_session=True)
 
     async def start(self, timeout: float = 60.0) -> EmbeddedCluster:
         """Start the scheduler, wait for its address, start the workers (they register on their own).
