@@ -34,10 +34,10 @@ import numpy as np  # noqa: E402
 from tests.test_service_support import Service, add_token, events, tiny_spec, wait_state  # noqa: E402
 
 
-def bench_spec(n_c1: int) -> dict:
+def bench_spec(n_c1: int, c1_per_unit: int = 2) -> dict:
     spec = tiny_spec(cells=12, c1={"start": 0.1, "stop": 0.9, "num": n_c1}, omega={"start": -0.1, "stop": 0.6,
                                                                                      "num": 40})
-    spec["run"]["c1_per_unit"] = 2
+    spec["run"]["c1_per_unit"] = c1_per_unit
     return spec
 
 
@@ -127,10 +127,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--c1", type=int, default=192, help="c1 values (the campaign's size: 2 x c1 x 40 points)")
+    ap.add_argument("--c1-per-unit", type=int, default=2, help="unit size (2: 80-point units of ~0.1 s)")
     ap.add_argument("--burst", type=int, default=100)
     ap.add_argument("--interval", type=float, default=1.0)
     args = ap.parse_args()
-    spec = bench_spec(args.c1)
+    spec = bench_spec(args.c1, args.c1_per_unit)
     with tempfile.TemporaryDirectory() as tmp:
         state = Path(tmp) / "state"
         token = add_token(state, "bench")
