@@ -94,6 +94,31 @@ def test_unit_write_commits_with_status_last_and_stores_all_nan_chunks(template)
     assert st_store.verify(plan, path) == []
 
 
+def test_unit_chunks_are_the_bytes_xarray_writes(template, tmp_path):
+    """The unit writer (zarr's asynchronous API, all variables at once) against an independent path: xarray's
+    ``to_zarr(region=...)`` of the same arrays into a second template. Every chunk file must be identical."""
+    spec, plan, path, lock = template
+    other = tmp_path / "by-xarray.zarr"
+    st_store.create_template(spec.with_store(os.fspath(other)), other, plan)
+    import zarr
+
+    zarr.config.set({"array.write_empty_chunks": True})
+    for index in ((0, 0, 0, 0), (1, 0, 0, 2)):
+        unit = plan.unit(index)
+        arrays = _compute(spec, unit)
+        if index[0] == 1:  # and a failed unit: all-NaN float chunks
+            arrays = st_store.failed_arrays(arrays["status"].shape)
+        st_store.write_unit(path, unit, arrays, lock.run_id)
+        ds = xr.Dataset({name: (st_store.DIMS, np.asarray(arrays[name], dtype=dtype)[None, None, None])
+                         for name, dtype in VARIABLES.items()})
+        ds.to_zarr(os.fspath(other), region=unit.region, mode="r+", consolidated=True, zarr_format=3)
+        for name in VARIABLES:
+            ours, theirs = st_store.chunk_file(path, name, unit), st_store.chunk_file(other, name, unit)
+            assert ours.read_bytes() == theirs.read_bytes(), (index, name)
+    a, b = xr.open_zarr(path), xr.open_zarr(other)
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+
+
 def test_region_must_be_exactly_one_chunk(template):
     spec, plan, path, lock = template
     good = plan.unit((0, 0, 0, 1))
