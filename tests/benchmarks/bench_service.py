@@ -41,14 +41,20 @@ def bench_spec(n_c1: int, c1_per_unit: int = 2) -> dict:
     return spec
 
 
-def _load(port: int, token: str, cid: str, burst: int, interval: float, stop, out) -> None:
+def _load(port: int, token: str, ids, ready, burst: int, interval: float, stop, out) -> None:
     """Bursts of ``burst`` concurrent GETs, one per kept-alive connection (a raw asyncio HTTP/1.1 client:
-    httpx's pool, at 100 concurrent requests, costs more than the server and would measure itself)."""
+    httpx's pool, at 100 concurrent requests, costs more than the server and would measure itself).
+
+    Started before the campaign: it imports and connects, sets ``ready``, then waits for the campaign id
+    on ``ids``, so that its own start-up is not counted against the campaign it loads."""
 
     async def main():
+        conns = [await asyncio.open_connection("127.0.0.1", port) for _ in range(burst)]
+        ready.set()
+        cid = await asyncio.to_thread(ids.get)
+        cpu0 = time.process_time()
         request = (f"GET /v1/campaigns/{cid} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
                    f"Authorization: Bearer {token}\r\n\r\n").encode()
-        conns = [await asyncio.open_connection("127.0.0.1", port) for _ in range(burst)]
 
         async def one(reader, writer) -> float:
             t = time.perf_counter()
@@ -70,7 +76,7 @@ def _load(port: int, token: str, cid: str, burst: int, interval: float, stop, ou
             await asyncio.sleep(max(interval - (time.perf_counter() - t0), 0))
         for _, w in conns:
             w.close()
-        out.put((latencies, time.process_time()))
+        out.put((latencies, time.process_time() - cpu0))
 
     asyncio.run(main())
 
@@ -89,18 +95,22 @@ def run_once(svc: Service, client: httpx.Client, token: str, spec: dict, load: b
     import psutil
 
     server = psutil.Process(svc.proc.pid)
-    cpu0, t0 = sum(server.cpu_times()[:2]), time.perf_counter()
-    r = client.post("/campaigns", json=spec)
-    r.raise_for_status()
-    cid = r.json()["id"]
     latencies: list[float] = []
     load_cpu = 0.0
     proc = None
     if load:
         ctx = mp.get_context("spawn")
-        stop, out = ctx.Event(), ctx.Queue()
-        proc = ctx.Process(target=_load, args=(svc.port, token, cid, burst, interval, stop, out))
+        stop, ready, ids, out = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
+        proc = ctx.Process(target=_load, args=(svc.port, token, ids, ready, burst, interval, stop, out))
         proc.start()
+        if not ready.wait(60):
+            raise RuntimeError("the load generator did not start")
+    cpu0, t0 = sum(server.cpu_times()[:2]), time.perf_counter()
+    r = client.post("/campaigns", json=spec)
+    r.raise_for_status()
+    cid = r.json()["id"]
+    if load:
+        ids.put(cid)
     try:
         wait_state(client, cid, "succeeded", timeout=600)
     finally:
