@@ -27,6 +27,7 @@ from tests.test_service_support import (
     tiny_spec,
     wait_for,
     wait_state,
+    wait_units,
 )
 
 pytestmark = pytest.mark.cluster
@@ -170,10 +171,7 @@ def test_cancel_running_then_resubmit_completes(svc, alice):
     r = alice.post("/campaigns", json=spec)
     assert r.status_code == 201, r.text
     cid = r.json()["id"]
-    t0 = time.monotonic()
-    while not [e for e in events(alice, cid) if e["type"] == "unit"]:
-        assert time.monotonic() - t0 < 120, "no unit finished"
-        time.sleep(0.2)
+    wait_units(alice, cid, 1)
     c = alice.post(f"/campaigns/{cid}/cancel")
     assert c.status_code == 202 and c.json()["cancel_requested"]
     t_cancel = time.monotonic()

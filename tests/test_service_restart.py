@@ -5,8 +5,6 @@ service starts a new cluster and the campaign finishes."""
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from sweep.spec import parse_spec, spec_hash
@@ -20,6 +18,7 @@ from tests.test_service_support import (
     tiny_spec,
     wait_for,
     wait_state,
+    wait_units,
 )
 
 
@@ -70,10 +69,7 @@ def test_kill9_mid_campaign_resumes_only_missing_units(tmp_path):
             assert r.status_code == 201, r.text
             cid = r.json()["id"]
             total = r.json()["progress"]["units_total"]
-            t0 = time.monotonic()
-            while len([e for e in events(c, cid) if e["type"] == "unit"]) < 4:
-                assert time.monotonic() - t0 < 120, "the campaign did not progress"
-                time.sleep(0.1)
+            wait_units(c, cid, 4)
         cluster = cluster_processes(state)
         assert len(cluster) >= 2, "the embedded scheduler and workers run in processes of their own"
         svc.kill9()
@@ -114,10 +110,7 @@ def test_a_dead_embedded_scheduler_is_started_again(tmp_path):
         svc.start()
         with svc.client(token) as c:
             cid = c.post("/campaigns", json=spec).json()["id"]
-            t0 = time.monotonic()
-            while len([e for e in events(c, cid) if e["type"] == "unit"]) < 3:
-                assert time.monotonic() - t0 < 120, "the campaign did not progress"
-                time.sleep(0.1)
+            wait_units(c, cid, 3)
             scheduler = [p for p in cluster_processes(state) if "dask_scheduler" in " ".join(p.cmdline())]
             assert len(scheduler) == 1
             os.kill(scheduler[0].pid, signal.SIGKILL)

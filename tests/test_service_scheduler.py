@@ -19,6 +19,7 @@ from tests.test_service_support import (
     reference_atlas,
     wait_for,
     wait_state,
+    wait_units,
 )
 from workers import status as st
 
@@ -37,10 +38,7 @@ def test_losing_the_scheduler_requeues_and_finishes_later(tmp_path):
         svc.start()
         with svc.client(token) as c:
             cid = c.post("/campaigns", json=spec).json()["id"]
-            t0 = time.monotonic()
-            while len([e for e in events(c, cid) if e["type"] == "unit"]) < 3:
-                assert time.monotonic() - t0 < 120, "the campaign did not progress"
-                time.sleep(0.1)
+            wait_units(c, cid, 3)
             dask.kill()
             camp = wait_state(c, cid, ("queued", "failed", "succeeded"), timeout=60)
             assert camp["state"] == "queued", camp

@@ -152,6 +152,12 @@ def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> 
     raise AssertionError(f"campaign {cid} not in {states} after {timeout} s (last: {camp['state']})")
 
 
+def wait_units(client: httpx.Client, cid: str, n: int, timeout: float = 120) -> list[dict]:
+    """Wait until ``n`` units of the campaign have committed (its ``unit`` events); returns them."""
+    return wait_for(lambda: [e for e in events(client, cid) if e["type"] == "unit"], lambda units: len(units) >= n,
+                    timeout, interval=0.1)
+
+
 def events(client: httpx.Client, cid: str) -> list[dict]:
     out, after = [], 0
     while True:
