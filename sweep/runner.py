@@ -418,6 +418,11 @@ def _exception(fut) -> BaseException | None:
 
 
 # ---------------------------------------------------------------- clusters
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS says, else the CPU count)."""
+    return (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()) or 1
+
+
 def make_local_cluster(workers: int | None = None, *, dashboard_address: str | None = ":8787"):
     """An embedded LocalCluster: processes, one thread each, one worker per core, BLAS threads 1."""
     import logging
@@ -426,7 +431,7 @@ def make_local_cluster(workers: int | None = None, *, dashboard_address: str | N
 
     for k, v in BLAS_ENV.items():
         os.environ.setdefault(k, v)
-    n = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()) or 1
+    n = workers or usable_cores()
     # Ctrl-C in a terminal reaches the whole process group: the worker processes ignore SIGINT (inherited
     # at spawn; Python keeps an ignored SIGINT ignored), so that only the driver stops, and stops them.
     import signal

@@ -15,8 +15,8 @@ Both are in their own session (a Ctrl-C in the service's terminal reaches only t
 stops them) and, on Linux, get SIGTERM from the kernel when the service dies, even by ``kill -9``
 (``PR_SET_PDEATHSIG``, asked for by the child before it execs), so no orphan keeps computing. The
 workers' session also gets the lower priority (its autogroup), or their nice value would rank nothing
-against the service. If either dies, :meth:`alive` says so and the
-dispatcher starts a new pair (the campaigns go back to the queue meanwhile, as for any lost scheduler).
+against the service. If either dies, :meth:`alive` says so and the dispatcher starts a new pair (the
+campaigns go back to the queue meanwhile, as for any lost scheduler).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from sweep.errors import ClusterError
-from sweep.runner import BLAS_ENV
+from sweep.runner import BLAS_ENV, usable_cores
 
 __all__ = ["EmbeddedCluster"]
 
@@ -64,8 +64,7 @@ os.execv(sys.executable, [sys.executable, "-m", *sys.argv[3:]])
 class EmbeddedCluster:
     def __init__(self, directory: Path, workers: int | None = None, *, worker_nice: int = 10):
         self.directory = Path(directory)
-        self.n_workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                                     else os.cpu_count()) or 1
+        self.n_workers = workers or usable_cores()
         self.worker_nice = worker_nice
         self.scheduler: subprocess.Popen | None = None
         self.workers: subprocess.Popen | None = None
