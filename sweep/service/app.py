@@ -647,7 +647,7 @@ def _version() -> m.Version:
     return m.Version(sweep=__version__, api="v1", python=platform.python_version(), packages=pkgs)
 
 
-# a small campaign (one branch, 2 x 16 points): the request-body example of the schema (and of its UI)
+# a small campaign (one branch, 2 c1 x 8 omega = 16 points): the request-body example of the schema and its UI
 _EXAMPLE_SPEC: dict[str, Any] = {
     "lattice": {"cells": 12},
     "grid": {"omega": {"start": 0.05, "stop": 0.5, "num": 8}, "c1": [0.3, 0.5], "h": 0.05, "gamma": 0.02,
