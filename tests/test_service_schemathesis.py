@@ -63,9 +63,10 @@ def test_api_conforms_to_its_schema(api_schema, fuzz_service):
     operations = [result.ok() for result in api_schema.get_all_operations()]
     assert len(operations) >= 12
     submits: list[int] = []
-    for operation in operations:
-        @given(case=operation.as_strategy())
-        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None,
+
+    def run(strategy, max_examples: int) -> None:
+        @given(case=strategy)
+        @settings(max_examples=max_examples, deadline=None, suppress_health_check=list(HealthCheck), database=None,
                   derandomize=DERANDOMIZE)
         def check(case):
             response = case.call_and_validate(headers=headers, checks=CHECKS)
@@ -73,16 +74,11 @@ def test_api_conforms_to_its_schema(api_schema, fuzz_service):
                 submits.append(response.status_code)
 
         check()
-        for strategy in operation.get_strategies_from_examples():  # the schema's own examples
-            @given(case=strategy)
-            @settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), database=None,
-                  derandomize=DERANDOMIZE)
-            def check_example(case):
-                response = case.call_and_validate(headers=headers, checks=CHECKS)
-                if case.method == "POST" and case.path == "/v1/campaigns":
-                    submits.append(response.status_code)
 
-            check_example()
+    for operation in operations:
+        run(operation.as_strategy(), 25)
+        for strategy in operation.get_strategies_from_examples():  # the schema's own examples
+            run(strategy, 5)
     # the schema describes what a spec accepts (axes as numbers, lists or ranges), so generated bodies get past
     # the parser to the size and cap checks, not only to 422
     assert any(code in (201, 409, 413, 429) for code in submits), sorted(set(submits))
