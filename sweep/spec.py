@@ -30,11 +30,13 @@ from sweep.errors import SpecError
 
 __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "CampaignSpec", "SizeEstimate",
            "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
-           "ATLAS_FIELDS", "BYTES_PER_POINT"]
+           "ATLAS_FIELDS", "BYTES_PER_POINT", "DEFAULT_C1_PER_UNIT"]
 
 # bytes per grid point on disk, uncompressed: 8 float64 variables, newton_iterations int32, status int8
 BYTES_PER_POINT = 8 * 8 + 4 + 1
 DEFAULT_MAX_POINTS = 100_000_000
+# c1 values per unit when `run.c1_per_unit` is left out; a shorter c1 axis is one unit along c1 (see CampaignSpec)
+DEFAULT_C1_PER_UNIT = 8
 # the parts of a spec that determine the atlas (and its hash)
 ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "run": {"c1_per_unit"}}
 
@@ -211,7 +213,10 @@ class SolverSpec(BaseModel):
 class RunSpec(BaseModel):
     model_config = _FROZEN
     store: str = Field("atlas.zarr", min_length=1)
-    c1_per_unit: int = Field(8, ge=1)
+    # left out: DEFAULT_C1_PER_UNIT, or the length of the c1 axis if that is shorter (filled in by CampaignSpec)
+    c1_per_unit: int = Field(DEFAULT_C1_PER_UNIT, ge=1, description=(
+        f"c1 values per work unit (one zarr chunk); default {DEFAULT_C1_PER_UNIT}, or the whole c1 axis "
+        f"when it has fewer values"))
     retries: int = Field(2, ge=0, le=100)  # re-runs of a unit that raised (worker deaths: allowed-failures)
     max_points: int = Field(DEFAULT_MAX_POINTS, ge=1)  # refuse larger grids (the estimate is in the message)
     window: int | None = Field(None, ge=1)  # units in flight at once; default 2 x the cluster's threads + 2
@@ -225,6 +230,30 @@ class CampaignSpec(BaseModel):
     grid: GridSpec
     solver: SolverSpec = SolverSpec()
     run: RunSpec = RunSpec()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_chunking(cls, data: Any) -> Any:
+        """Fill in a left-out ``run.c1_per_unit`` as ``min(DEFAULT_C1_PER_UNIT, len(c1))``, so the default fits
+        every valid grid. An axis of 8 or more c1 values gets 8, as before: the hash of such a spec is unchanged
+        (the resolved value is what the canonical JSON holds). A malformed grid is left to the field validators."""
+        if not isinstance(data, dict):
+            return data
+        run, grid = data.get("run", {}), data.get("grid")
+        if isinstance(run, RunSpec):
+            if "c1_per_unit" in run.model_fields_set:
+                return data
+        elif not isinstance(run, dict) or "c1_per_unit" in run:
+            return data
+        try:
+            n_c1 = len(grid.c1) if isinstance(grid, GridSpec) else len(Axis.parse(grid["c1"]))
+        except (ValueError, TypeError, KeyError, ValidationError):
+            return data
+        if n_c1 >= DEFAULT_C1_PER_UNIT:
+            return data
+        run = run.model_copy(update={"c1_per_unit": n_c1}) if isinstance(run, RunSpec) else {**run,
+                                                                                               "c1_per_unit": n_c1}
+        return {**data, "run": run}
 
     @model_validator(mode="after")
     def _chunking(self) -> CampaignSpec:

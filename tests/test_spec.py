@@ -15,6 +15,7 @@ from hypothesis import strategies as st_h
 
 from sweep import cli
 from sweep.errors import SpecError
+from sweep.plan import make_plan
 from sweep.spec import canonical_json, check_size, estimate_size, load_spec, parse_spec, spec_hash
 from tests.conftest import SMALL_SPEC, run_sweep, write_spec
 
@@ -206,6 +207,71 @@ def test_valid_specs_round_trip_through_json_with_a_stable_hash(omega, c1, h, ga
     again = parse_spec(json.loads(canonical_json(spec)))
     assert again == spec and spec_hash(again) == spec_hash(spec)
     assert spec.shape[3] == len(spec.axes["c1"]) and (spec.axes["c1"] > 0).all()
+
+
+def _without_chunking(**grid) -> dict:
+    d = copy.deepcopy(SMALL_SPEC)
+    del d["run"]["c1_per_unit"]
+    d["grid"].update(grid)
+    return d
+
+
+@pytest.mark.parametrize("c1", [[0.5], [0.2, 0.5], {"start": 0.1, "stop": 0.7, "num": 7}])
+def test_a_short_c1_axis_without_c1_per_unit_is_one_unit_along_c1(c1):
+    # issue 16 item 4: `c1 = [0.5]` with no `run.c1_per_unit` was refused ("a unit of 8 c1 values ...")
+    spec = parse_spec(_without_chunking(c1=c1))
+    n_c1 = len(spec.axes["c1"])
+    assert n_c1 < 8 and spec.run.c1_per_unit == n_c1
+    nb, ng, nh = spec.shape[:3]
+    assert estimate_size(spec).units == nb * ng * nh  # one unit per (branch, gamma, h)
+    again = parse_spec(json.loads(canonical_json(spec)))  # the resolved value is written out: same spec, same hash
+    assert again == spec and spec_hash(again) == spec_hash(spec)
+
+
+@pytest.mark.parametrize("n_c1", [8, 9, 20])
+def test_a_long_c1_axis_without_c1_per_unit_keeps_8_and_its_hash(n_c1):
+    # the default of specs that already worked is unchanged, so is their hash (stores made before stay valid)
+    c1 = {"start": 0.1, "stop": 0.9, "num": n_c1}
+    explicit = copy.deepcopy(_without_chunking(c1=c1))
+    explicit["run"]["c1_per_unit"] = 8
+    left_out = parse_spec(_without_chunking(c1=c1))
+    assert left_out.run.c1_per_unit == 8
+    assert spec_hash(left_out) == spec_hash(parse_spec(explicit))
+    assert estimate_size(left_out).units == 2 * math.ceil(n_c1 / 8)
+
+
+def test_an_explicit_c1_per_unit_over_the_axis_is_still_refused():
+    d = _without_chunking(c1=[0.5])
+    d["run"]["c1_per_unit"] = 8
+    with pytest.raises(SpecError, match=r"`run.c1_per_unit`.*8 c1 values.*1 values \(allowed: 1 to 1\)"):
+        parse_spec(d)
+
+
+@settings(max_examples=60, deadline=None)
+@given(c1=_axis(0.01, 2.0), omega=_axis())
+def test_the_default_chunking_fits_every_valid_grid(c1, omega):
+    d = {"grid": {"omega": omega, "c1": c1, "h": [0.05], "gamma": [0.0]}}
+    spec = parse_spec(d)  # no SpecError for any valid grid
+    n_c1 = len(spec.axes["c1"])
+    assert spec.run.c1_per_unit == min(8, n_c1)
+    units = list(make_plan(spec).units())
+    covered = sorted(i for u in units for i in range(u.c1_start, u.c1_stop))
+    assert covered == sorted(list(range(n_c1)) * len(spec.grid.branch))  # every c1 index in exactly one unit per branch
+
+
+@pytest.mark.cluster
+def test_a_one_value_c1_spec_without_c1_per_unit_runs_to_the_reference_atlas(tmp_path):
+    import xarray as xr
+
+    from tests.conftest import assert_atlas_equal, reference_atlas
+
+    d = _without_chunking(c1=[0.5], omega={"start": -0.1, "stop": 0.6, "num": 6})
+    d["run"]["store"] = str(tmp_path / "atlas.zarr")
+    proc = run_sweep("run", str(write_spec(tmp_path / "spec.json", d)), "--workers", "1", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    ds = xr.open_zarr(tmp_path / "atlas.zarr")
+    assert dict(ds.sizes) == {"branch": 2, "gamma": 1, "h": 1, "c1": 1, "omega": 6}
+    assert_atlas_equal(ds.load(), reference_atlas(d))
 
 
 def test_importing_sweep_does_not_import_dask_zarr_or_xarray():
