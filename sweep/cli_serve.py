@@ -113,6 +113,11 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("watch", help="a live progress bar of a campaign (from its event stream)")
     p.add_argument("id", metavar="ID")
+    p.add_argument("--from-start", action="store_true",
+                   help="replay the campaign's history from its first event (default: from its current progress)")
+    p.add_argument("--lines", action="store_true",
+                   help="one line per change (ID DONE/TOTAL STATE) instead of a bar; the default when stderr "
+                        "is not a terminal")
     _client_options(p)
     p.set_defaults(func=_watch)
 
@@ -156,7 +161,7 @@ def _token_add(args) -> int:
         token_id, token = add_token(db, args.user.strip(), args.admin, args.expires)
     finally:
         db.close()
-    print(token)
+    print(token, flush=True)
     until = f", valid until {_utc(time.time() + args.expires)}" if args.expires else ""
     print(f"token {token_id} for {args.user}{' (admin)' if args.admin else ''}{until}; it is shown only now",
           file=sys.stderr)
@@ -282,9 +287,9 @@ def _submit(args) -> int:
     if args.json:
         print(json.dumps(camp))
     else:
-        print(camp["id"])
+        print(camp["id"], flush=True)  # before the stderr line, also when both go to one pipe or file
         print(f"submitted {camp['id']} ({camp['state']}, {camp['progress']['points_total']:,} points); "
-              f"follow it with `sweep watch {camp['id']}`", file=sys.stderr)
+              f"follow it with `sweep watch {camp['id']}`", file=sys.stderr, flush=True)
     return 0
 
 
@@ -316,33 +321,72 @@ def _campaigns(args) -> int:
 
 
 def _watch(args) -> int:
-    from tqdm.auto import tqdm
+    """Follow a campaign: a bar on a terminal, else one line per change, both on stderr (``--json``: the events
+    on stdout). A late watch starts at the campaign's current progress and follows only the events after it;
+    ``--from-start`` replays the history."""
+    from sweep.service.client import ServiceError, WatchProgress
 
-    from sweep.service.client import ServiceError
-
+    view = None
     with _client(args) as c:
         try:
             camp = c.request("GET", f"/campaigns/{args.id}")
-            prog = camp["progress"]
-            bar = tqdm(total=prog["points_total"], initial=prog["points_done"], unit="pt", desc=args.id,
-                       file=sys.stderr, disable=args.json)
-            state = camp["state"]
-            for event in c.stream_events(args.id):
-                data = event["data"]
-                if "points_done" in data:
-                    bar.n = data["points_done"]
-                    bar.total = data.get("points_total", bar.total)
-                    bar.refresh()
-                if event["type"] == "state":
-                    state = data["state"]
-                    bar.set_postfix_str(state)
+            progress = WatchProgress.from_start(camp) if args.from_start else WatchProgress.from_campaign(camp)
+            view = None if args.json else _LineView(args.id) if args.lines or not sys.stderr.isatty() \
+                else _BarView(args.id)
+            if view is not None:
+                view.show(progress)
+            for event in c.stream_events(args.id, after=0 if args.from_start else camp["seq"]):
+                changed = progress.apply(event)
                 if args.json:
                     print(json.dumps(event), flush=True)
-            bar.close()
+                elif changed or isinstance(view, _BarView):
+                    view.show(progress)
         except ServiceError as exc:
             return _client_error(exc)
-    print(f"{args.id}: {state}", file=sys.stderr)
-    return 0 if state == "succeeded" else 1
+        finally:
+            if view is not None:
+                view.close()
+    if not isinstance(view, _LineView):  # the line mode's last line says it already
+        print(f"{args.id}: {progress.state}", file=sys.stderr, flush=True)
+    return 0 if progress.state == "succeeded" else 1
+
+
+class _LineView:
+    """The line mode of ``sweep watch``: one flushed line on stderr per change."""
+
+    def __init__(self, cid: str):
+        self.cid = cid
+
+    def show(self, progress) -> None:
+        print(progress.line(self.cid), file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
+
+
+class _BarView:
+    """The bar of ``sweep watch`` (tqdm on stderr): the service's counts, state, rate and ETA, nothing of tqdm's
+    own rate (that would come from when the events arrive, not from the run)."""
+
+    def __init__(self, cid: str):
+        self.cid, self.bar = cid, None
+
+    def show(self, progress) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            sys.stdout.flush()  # what was printed before the bar comes before it
+            self.bar = tqdm(total=progress.points_total, initial=progress.points_done, unit="pt", desc=self.cid,
+                            file=sys.stderr, dynamic_ncols=True, postfix=progress.describe(),
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt}{postfix}")
+        self.bar.total = progress.points_total
+        self.bar.n = progress.points_done
+        self.bar.set_postfix_str(progress.describe(), refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _request(args, method: str, path: str, done: str, **kw) -> int:

@@ -3,6 +3,10 @@
 The server URL: ``--server``, else ``$SWEEP_SERVER``, else ``http://127.0.0.1:8750``. The token:
 ``--token-file``, else ``$SWEEP_TOKEN``, else the file named by ``$SWEEP_TOKEN_FILE``; none on an open
 (loopback, token-less) service.
+
+:class:`WatchProgress` folds a campaign's events into what ``sweep watch`` shows: it starts from the
+campaign's current progress (or from zero when replaying from the start), takes the rate the service
+reports in its ``unit`` events, and never moves backwards within a run.
 """
 
 from __future__ import annotations
@@ -10,12 +14,13 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from sweep.errors import InputError, SweepError
 
-__all__ = ["ServiceClient", "ServiceError", "resolve_server", "resolve_token", "DEFAULT_SERVER"]
+__all__ = ["ServiceClient", "ServiceError", "WatchProgress", "resolve_server", "resolve_token", "DEFAULT_SERVER"]
 
 DEFAULT_SERVER = "http://127.0.0.1:8750"
 
@@ -46,6 +51,82 @@ def resolve_token(token_file: str | None) -> str | None:
         except OSError as exc:
             raise InputError(f"`SWEEP_TOKEN_FILE`: cannot read it: {exc.strerror}") from None
     return None
+
+
+@dataclass
+class WatchProgress:
+    """What ``sweep watch`` shows of a campaign: points done of the total, its state and the service's rate.
+
+    Built from the campaign (:meth:`from_campaign`, a late watch: its current progress and the rate
+    ``GET /campaigns/{id}`` reports) or from zero (:meth:`from_start`, a replay of the history), then updated
+    by :meth:`apply` for each event in order:
+
+    - ``unit``: points done and total from the event, never below what is shown already (events arrive in
+      order, so this only guards against a replay mixed with a current value); the rate is the event's
+      ``points_per_second``, the service's rate of the run at that commit (none from an older service);
+    - ``progress`` (the service recounting the atlas when a run starts): taken as it is, the one place the
+      count may go down (``resubmit --retry-failed`` computes the failed points again);
+    - ``state`` and ``submitted``: the state; a run starting or ending clears the rate.
+    """
+
+    points_done: int
+    points_total: int
+    state: str
+    points_per_second: float | None = None
+
+    @classmethod
+    def from_campaign(cls, camp: dict[str, Any]) -> WatchProgress:
+        p = camp["progress"]
+        rate = p.get("points_per_second") if camp["state"] in ("running", "cancelling") else None
+        return cls(p["points_done"], p["points_total"], camp["state"], rate)
+
+    @classmethod
+    def from_start(cls, camp: dict[str, Any]) -> WatchProgress:
+        return cls(0, camp["progress"]["points_total"], "queued")
+
+    @property
+    def key(self) -> tuple[int, int, str]:
+        """What a change is (one line of the line mode each): points done, points total, state."""
+        return self.points_done, self.points_total, self.state
+
+    @property
+    def eta_seconds(self) -> float | None:
+        if not self.points_per_second or self.state not in ("running", "cancelling"):
+            return None
+        return max(self.points_total - self.points_done, 0) / self.points_per_second
+
+    def apply(self, event: dict[str, Any]) -> bool:
+        """Update from one event; True if points done, points total or the state changed."""
+        before = self.key
+        kind, data = event.get("type"), event.get("data") or {}
+        if kind in ("state", "submitted") and isinstance(data.get("state"), str):
+            if data["state"] != self.state:
+                self.points_per_second = None
+            self.state = data["state"]
+        elif kind == "progress" and "points_done" in data:
+            self.points_done = int(data["points_done"])
+            self.points_total = int(data.get("points_total", self.points_total))
+        elif kind == "unit" and "points_done" in data:
+            self.points_total = int(data.get("points_total", self.points_total))
+            self.points_done = max(self.points_done, int(data["points_done"]))
+            rate = data.get("points_per_second")
+            self.points_per_second = float(rate) if isinstance(rate, int | float) and rate > 0 else None
+        return self.key != before
+
+    def describe(self) -> str:
+        """The state, and while it runs the service's rate and the ETA from it: ``running, 120 pt/s, ETA 0:42``."""
+        out = self.state
+        if self.points_per_second and self.state in ("running", "cancelling"):
+            out += f", {self.points_per_second:,.1f} pt/s"
+            eta = self.eta_seconds
+            if eta is not None:
+                m, sec = divmod(round(eta), 60)
+                out += f", ETA {m // 60}:{m % 60:02d}:{sec:02d}" if m >= 60 else f", ETA {m}:{sec:02d}"
+        return out
+
+    def line(self, cid: str) -> str:
+        """One line of the line mode: ``ID DONE/TOTAL STATE[, RATE pt/s, ETA M:SS]``."""
+        return f"{cid} {self.points_done}/{self.points_total} {self.describe()}"
 
 
 class ServiceClient:

@@ -311,12 +311,12 @@ class Dispatcher:
         now = time.time()
         self._set_state(cid, "running", {"run": row["runs"] + 1}, runs=row["runs"] + 1, started=now, run_started=now,
                         run_points=0, message=None)
-        task = asyncio.create_task(self._run(cid, row), name=f"sweep-run-{cid}")
+        task = asyncio.create_task(self._run(cid, row, now), name=f"sweep-run-{cid}")
         run = Run(task)
         self.runs[cid] = run
         task.add_done_callback(lambda _: self.wake())
 
-    async def _run(self, cid: str, row: dict[str, Any]) -> RunOutcome:
+    async def _run(self, cid: str, row: dict[str, Any], run_started: float) -> RunOutcome:
         spec = parse_spec(json.loads(row["spec_json"]))
         run = self.runs[cid]
         run_points = 0
@@ -328,7 +328,11 @@ class Dispatcher:
         async def on_unit(res, counts: dict[str, int]) -> None:
             nonlocal run_points
             run_points += res.points
-            data = {"unit": res.unit.name, "points": res.points, "failed": res.failed, **counts}
+            # the rate of this run as GET /campaigns/{id} reports it (its points / seconds since it started),
+            # so that a client following the events shows the service's rate, not one from event timestamps
+            elapsed = time.time() - run_started
+            data = {"unit": res.unit.name, "points": res.points, "failed": res.failed, "run_points": run_points,
+                    "points_per_second": run_points / elapsed if elapsed > 0 else None, **counts}
             if res.error:
                 data["error"] = res.error[:300]
             # the durable commit (an fsync) in a thread: the event loop keeps answering meanwhile; the

@@ -1,0 +1,248 @@
+"""`sweep watch` against a real `sweep serve`: a late watch starts at the campaign's progress and never moves back.
+
+Issue 17: a watch attached to a campaign that was already half done replayed every past event (the bar jumped
+to 100 %, restarted at 0 % and showed negative rates). Here a campaign is run to about half, cancelled, held
+in the queue behind another one (``--max-running 1``) and resubmitted; `sweep watch` attaches while it is
+queued, half done, and its line-mode output (stderr is a pipe, not a terminal) is read line by line. Every
+step is gated on events or on the watch's own output, never on sleeps. The same replay on a pseudo-terminal
+draws the bar. The first tests check :class:`sweep.service.client.WatchProgress` (what is shown, event by
+event) without a service.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import queue
+import re
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from sweep.service.client import WatchProgress
+from tests.test_service_support import (
+    Service,
+    add_token,
+    child_env,
+    events,
+    tiny_spec,
+    wait_state,
+    wait_units,
+)
+
+LINE = re.compile(r"^(?P<id>c_\w+) (?P<done>\d+)/(?P<total>\d+) (?P<state>[a-z]+)"
+                  r"(?:, (?P<rate>[\d,.]+) pt/s(?:, ETA [\d:]+)?)?$")
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    state = tmp_path_factory.mktemp("watch-state")
+    token = add_token(state, "alice")
+    service = Service(state, "--workers", "1", "--max-running", "1", "--cancel-timeout", "60")
+    service.token = token
+    try:
+        service.start(timeout=300)  # the embedded cluster's first start is slow on a loaded machine
+        yield service
+    finally:
+        service.stop()
+
+
+def slow_spec(cells: int, n_c1: int) -> dict:
+    """One unit of 10 points per c1 value and branch, one in flight at a time: a run of a few seconds."""
+    spec = tiny_spec(cells=cells, c1={"start": 0.15, "stop": 0.75, "num": n_c1},
+                     omega={"start": -0.1, "stop": 0.6, "num": 10})
+    spec["run"].update(c1_per_unit=1, window=1)
+    return spec
+
+
+def parse(lines: list[str], cid: str) -> list[dict]:
+    out = []
+    for text in lines:
+        m = LINE.match(text)
+        assert m, f"not a line of the line mode: {text!r}"
+        assert m["id"] == cid
+        out.append({"done": int(m["done"]), "total": int(m["total"]), "state": m["state"],
+                    "rate": float(m["rate"].replace(",", "")) if m["rate"] else None})
+    return out
+
+
+def watch_cmd(svc, cid: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "sweep.cli", "watch", cid, "--server", svc.url, *extra]
+
+
+def _unit(seq: int, done: int, total: int = 80, rate: float | None = 5.0) -> dict:
+    data = {"unit": f"u{seq}", "points": 10, "failed": 0, "points_done": done, "points_total": total}
+    if rate is not None:
+        data["points_per_second"] = rate
+    return {"seq": seq, "time": 1000.0 + seq, "type": "unit", "data": data}
+
+
+def _campaign(state: str, done: int, total: int = 80, rate: float | None = None) -> dict:
+    return {"state": state, "seq": 7, "progress": {"points_done": done, "points_total": total,
+                                                   "points_per_second": rate}}
+
+
+def test_watch_progress_starts_at_the_campaign_and_never_moves_back():
+    p = WatchProgress.from_campaign(_campaign("running", 40, rate=4.0))
+    assert p.key == (40, 80, "running") and p.points_per_second == 4.0 and p.eta_seconds == 10.0
+    assert not p.apply(_unit(3, 20))  # an older count (a replayed event) changes nothing shown
+    assert p.points_done == 40
+    assert p.apply(_unit(8, 50, rate=2.5)) and p.key == (50, 80, "running")
+    assert p.points_per_second == 2.5 and p.eta_seconds == 12.0  # the event's rate, not one from its time stamps
+    assert p.describe() == "running, 2.5 pt/s, ETA 0:12"
+    assert not p.apply(_unit(9, 50, rate=-3.0)) and p.points_per_second is None  # never a negative rate
+    assert p.apply({"seq": 10, "type": "state", "data": {"state": "succeeded"}})
+    assert p.key == (50, 80, "succeeded") and p.points_per_second is None and p.eta_seconds is None
+    assert p.line("c_x") == "c_x 50/80 succeeded"
+
+
+def test_watch_progress_of_a_queued_or_finished_campaign_shows_no_rate():
+    # the service reports no rate outside a run; a stale value in the campaign is not shown either
+    assert WatchProgress.from_campaign(_campaign("queued", 40, rate=9.0)).describe() == "queued"
+    assert WatchProgress.from_campaign(_campaign("succeeded", 80)).line("c_x") == "c_x 80/80 succeeded"
+
+
+def test_watch_progress_from_start_and_a_recount_at_a_new_run():
+    p = WatchProgress.from_start(_campaign("succeeded", 80))
+    assert p.key == (0, 80, "queued")
+    assert not p.apply({"seq": 1, "type": "submitted", "data": {"state": "queued", "owner": "a"}})
+    assert p.apply({"seq": 2, "type": "state", "data": {"state": "running", "run": 1}})
+    assert p.apply(_unit(3, 10)) and p.apply(_unit(4, 20))
+    assert not p.apply({"seq": 5, "type": "resubmit_requested", "data": {"retry_failed": True}})
+    # the service recounts the atlas when a run starts: --retry-failed takes the failed points off again
+    assert p.apply({"seq": 6, "type": "progress", "data": {"points_done": 15, "points_total": 80}})
+    assert p.key == (15, 80, "running")
+    assert p.apply(_unit(7, 80, rate=None)) and p.points_per_second is None  # an older service: no rate shown
+
+
+@pytest.mark.cluster
+@pytest.mark.slow  # a service and three campaigns: about 30 s on an idle machine
+def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path):
+    env = child_env(SWEEP_TOKEN=svc.token)
+    with svc.client(svc.token) as alice:
+        # submit through the CLI with stdout and stderr in one pipe: the id (stdout) comes first
+        spec_file = tmp_path / "a.json"
+        spec_file.write_text(json.dumps(slow_spec(cells=9, n_c1=4)))  # 8 units, 80 points
+        r = subprocess.run([sys.executable, "-m", "sweep.cli", "submit", os.fspath(spec_file), "--server", svc.url],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout
+        out = r.stdout.splitlines()
+        assert len(out) == 2 and out[1].startswith(f"submitted {out[0]} "), out
+        cid = out[0]
+
+        # about half of it, then cancelled: a campaign with a history of events from 0 up to half
+        wait_units(alice, cid, 4, timeout=180)
+        assert alice.post(f"/campaigns/{cid}/cancel").status_code == 202
+        camp = wait_state(alice, cid, ("cancelled", "succeeded"), timeout=120)
+        assert camp["state"] == "cancelled", "the campaign finished before the cancel: too fast a spec"
+        total, half = camp["progress"]["points_total"], camp["progress"]["points_done"]
+        assert 0 < half < total
+
+        # another campaign takes the only running slot; the resubmitted one waits, half done
+        blocker = alice.post("/campaigns", json=slow_spec(cells=11, n_c1=30)).json()["id"]
+        wait_state(alice, blocker, "running")
+        assert alice.post(f"/campaigns/{cid}/resubmit").status_code == 202
+        wait_state(alice, cid, "queued")
+        at_attach = alice.get(f"/campaigns/{cid}").json()["progress"]["points_done"]
+        assert at_attach == half
+
+        proc = subprocess.Popen(watch_cmd(svc, cid), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)
+        lines: queue.Queue[str | None] = queue.Queue()
+
+        def read() -> None:
+            for text in proc.stderr:
+                lines.put(text.rstrip("\n"))
+            lines.put(None)
+
+        threading.Thread(target=read, daemon=True).start()
+        try:
+            first = lines.get(timeout=120)  # the watch has attached: now let the campaign run
+            assert first is not None, "the watch ended without a line"
+            assert alice.post(f"/campaigns/{blocker}/cancel").status_code == 202
+            got = [first]
+            while (text := lines.get(timeout=300)) is not None:
+                got.append(text)
+            assert proc.wait(timeout=60) == 0, got
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+
+    shown = parse(got, cid)
+    assert shown[0]["done"] >= at_attach and shown[0]["state"] == "queued", got[0]
+    done = [s["done"] for s in shown]
+    assert done == sorted(done), f"the progress moved backwards: {done}"
+    assert all(s["total"] == total for s in shown)
+    assert shown[-1] == {"done": total, "total": total, "state": "succeeded", "rate": None}
+    assert "running" in [s["state"] for s in shown], "the watch saw none of the run"
+    assert len({tuple(s.items()) for s in shown}) == len(shown), "a line repeats without a change"
+    # the rates shown are the ones the service reported in the unit events of this run, never computed here
+    with svc.client(svc.token) as alice:
+        evs = events(alice, cid)
+    resubmitted = max(e["seq"] for e in evs if e["type"] == "resubmit_requested")
+    run2 = [e["data"] for e in evs if e["type"] == "unit" and e["seq"] > resubmitted]
+    assert [d["run_points"] for d in run2] == list(itertools.accumulate(d["points"] for d in run2))
+    assert all(d["points_per_second"] > 0 for d in run2)
+    reported = {f"{d['points_per_second']:,.1f}" for d in run2}
+    rates = [s["rate"] for s in shown if s["rate"] is not None]
+    assert rates, "no rate was shown while it ran"
+    assert all(r > 0 for r in rates)
+    assert {f"{r:,.1f}" for r in rates} <= reported
+
+    # a watch of the finished campaign: one line, at its end, no replay
+    late = subprocess.run(watch_cmd(svc, cid), env=env, capture_output=True, text=True, timeout=120)
+    assert late.returncode == 0, late.stderr
+    assert parse(late.stderr.splitlines(), cid) == [{"done": total, "total": total, "state": "succeeded",
+                                                     "rate": None}]
+
+    # --from-start replays the history on purpose: from 0, through the cancel, to the end
+    replay = subprocess.run(watch_cmd(svc, cid, "--from-start"), env=env, capture_output=True, text=True,
+                            timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    history = parse(replay.stderr.splitlines(), cid)
+    assert history[0] == {"done": 0, "total": total, "state": "queued", "rate": None}
+    assert [s["state"] for s in history].count("cancelled") == 1
+    assert history[-1]["state"] == "succeeded" and history[-1]["done"] == total
+    assert [s["done"] for s in history] == sorted(s["done"] for s in history)
+    assert all(s["rate"] is None or s["rate"] > 0 for s in history)
+
+    # on a terminal, the same replay as a bar: its percentages only go up, to 100 %, and it shows no tqdm rate
+    screen = _on_a_terminal(watch_cmd(svc, cid, "--from-start"), env)
+    percents = [int(p) for p in re.findall(r"(\d+)%\|", screen)]
+    assert percents and percents == sorted(percents) and percents[-1] == 100, screen[-2000:]
+    assert "succeeded" in screen and "-" not in "".join(re.findall(r"[-\d.,]+pt/s", screen))
+    assert "it/s" not in screen and "?" not in screen
+
+
+def _on_a_terminal(cmd: list[str], env: dict) -> str:
+    """Run a command with its stderr on a pseudo-terminal; everything it wrote there."""
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal has a size
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=slave, start_new_session=True)
+    os.close(slave)
+    chunks = []
+    try:
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: the terminal's other side closed (the command ended)
+                break
+            if not data:
+                break
+            chunks.append(data)
+        assert proc.wait(timeout=120) == 0, b"".join(chunks)[-2000:]
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    return b"".join(chunks).decode(errors="replace")
