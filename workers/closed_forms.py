@@ -20,6 +20,8 @@ __all__ = [
     "edge_eigenvalues_zero",
     "onset_slope",
     "onset_profile",
+    "open_edge_splitting",
+    "open_edge_right_share",
     "paper_decay_factor",
     "paper_tau",
     "paper_zeta",
@@ -105,6 +107,58 @@ def onset_profile(nu: float, sites: int, c1: float, c2: float) -> np.ndarray:
     n = np.arange((sites + 1) // 2)
     phi[0::2] = np.sqrt(max(nu, 0.0) * (1 + rho * rho)) * rho**n
     return phi
+
+
+# --------------------------------------------------------------------------- the open chain (2N sites)
+def open_edge_splitting(c1: float, c2: float, cells: int) -> float:
+    """Splitting delta of the two edge modes of the open chain of 2N sites: K has eigenvalues +-delta.
+
+    With intra-cell bond c1 and inter-cell bond c2, the edge pair has Bloch number k = pi + i kappa, where
+    kappa > 0 solves c1 sinh((N + 1) kappa) = c2 sinh(N kappa) (the quantization of a_{N+1} = 0 for the
+    chain b_0 = 0, ..., b_N). Rewritten as c2 - c1 e^kappa = e^(-2 N kappa) (c2 - c1 e^-kappa), the energy
+    E^2 = (c2 - c1 e^kappa)(c2 - c1 e^-kappa) gives, without cancellation,
+
+        delta = e^(-N kappa) (c2 - c1 e^(-kappa))  ~  (c2^2 - c1^2) / c2 * (c1 / c2)^N   (PHYSICS.md section 7).
+
+    The root exists for N (c2 - c1) > c1; for shorter chains (or c1 >= c2) there is no separated edge pair
+    and the smallest |eigenvalue| of K is returned (computed, not closed form).
+    """
+    c1, c2, n = float(c1), float(c2), int(cells)
+    if not (0.0 < c1 and n * (c2 - c1) > c1):
+        from scipy.linalg import eigvalsh_tridiagonal
+
+        kappa = np.where(np.arange(2 * n - 1) % 2 == 0, c1, c2)
+        return float(np.min(np.abs(eigvalsh_tridiagonal(np.zeros(2 * n), kappa))))
+
+    def g(k):
+        return c2 - c1 * np.exp(k) - np.exp(-2 * n * k) * (c2 - c1 * np.exp(-k))
+
+    hi = float(np.log(c2 / c1))  # g(hi) < 0; g > 0 just above 0 (the trivial root k = 0)
+    lo = 0.5 * hi
+    while g(lo) <= 0.0:
+        lo *= 0.5
+    for _ in range(200):  # bisection to the last bit of kappa (delta's relative error is then ~ N eps)
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (mid, hi) if g(mid) > 0.0 else (lo, mid)
+    k = 0.5 * (lo + hi)
+    return float(np.exp(-n * k) * (c2 - c1 * np.exp(-k)))
+
+
+def open_edge_right_share(nu, delta: float):
+    """Fraction of the left-edge state's power on the far (right) edge mode, in the two-mode (dimer) model.
+
+    Projecting the stationary equation onto the two edge modes, coupled by the splitting delta, gives
+    A B = delta / g and A^2 + B^2 = nu / g for the left (A) and right (B) amplitudes of the asymmetric
+    state. It exists only for nu >= 2 delta (a pitchfork off the two-edge state) and carries the share
+    B^2 / (A^2 + B^2) = (1 - sqrt(1 - 4 delta^2 / nu^2)) / 2 ~ (delta / nu)^2 on the right edge.
+    NaN below 2 delta, where no left-edge state exists.
+    """
+    nu = np.asarray(nu, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = 1.0 - 4.0 * (delta / nu) ** 2
+        return np.where(r >= 0, 0.5 * (1.0 - np.sqrt(np.where(r >= 0, r, 0.0))), np.nan)
 
 
 # --------------------------------------------------------------------------- the paper's approximation
