@@ -66,6 +66,7 @@ def _clean(x: float):
 def point_summary(state) -> dict:
     """The JSON object of ``sweep point --json`` (keys of DESIGN.md, plus the parameters)."""
     from workers import closed_forms as cf
+    from workers.states import mode_region
     from workers.status import FLAGS
 
     names = {v: k for k, v in FLAGS.items()}
@@ -85,6 +86,12 @@ def point_summary(state) -> dict:
         "edge_amplitude": abs(state.psi[0]) if state.psi is not None else float("nan"),
         "localization": state.localization,
         "mode_localization": spec.mode_localization if spec is not None else float("nan"),
+        "mode_localization_right": state.mode_localization_right,
+        "leading_mode": (str(mode_region(spec.mode_localization, state.mode_localization_right)) or None
+                         if spec is not None else None),
+        # open chain: the splitting of its two edge modes (edge_modes_hybridized where nu_s <= 10 delta)
+        "edge_splitting": (cf.open_edge_splitting(state.c1, state.lattice.c2, state.lattice.cells)
+                           if state.lattice.boundary == "open" else None),
         "power_paper": float(cf.paper_power(state.nu, state.c1, state.lattice.c2)),
         "power_onset_slope": cf.onset_slope(state.c1, state.lattice.c2) * state.nu,
         "newton_iterations": state.newton_iterations,

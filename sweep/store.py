@@ -75,6 +75,8 @@ VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
     "localization": {"long_name": "fraction of the power in the first quarter of the lattice", "units": "1"},
     "mode_localization": {"long_name": "fraction of the leading eigenmode's norm in the first quarter of the lattice",
                           "units": "1"},
+    "mode_localization_right": {"long_name": "fraction of the leading eigenmode's norm in the last quarter of the "
+                                             "lattice (the right edge)", "units": "1"},
     "newton_iterations": {"long_name": "Newton iterations of the last continuation step", "units": "1"},
     "residual": {"long_name": "max norm of the stationary residual", "units": "1"},
     "status": {"long_name": "status of the grid point", "units": "1", "flag_values": list(st.FLAG_VALUES),

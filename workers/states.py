@@ -3,6 +3,12 @@
 ``solve_line`` is what a work unit runs for one (c1, h, Gamma, branch): one continuation from the
 onset serves the whole omega line. ``solve_point`` is the same for a single omega, keeping the state,
 the spectrum and the leading eigenmode (for ``sweep point``, the plots and the dynamics).
+
+Where the leading eigenmode lives is told by two fractions of its norm: ``mode_localization`` (first
+quarter of the sites, the left edge) and ``mode_localization_right`` (last quarter, the right edge);
+:func:`mode_region` names it ``left_edge``, ``right_edge`` or ``bulk``. On the open chain the right end carries
+its own linear edge mode (lambda = -Gamma +- sqrt(h^2 - omega^2), parametrically unstable for |omega| < chi),
+which the second fraction tells from a bulk mode (docs/open_chain.md).
 """
 
 from __future__ import annotations
@@ -15,13 +21,18 @@ from workers import closed_forms as cf
 from workers import status as st
 from workers.continuation import Continuation, ContinuationReport, Settings
 from workers.lattice import Lattice, general_residual, make_lattice, phase_locked_residual
+from workers.newton import banded_solver, newton
+from workers.open_chain import HYBRIDIZATION_FACTOR, follow_left_edge
 from workers.problems import GeneralProblem, PhaseLockedProblem
 from workers.stability import Spectrum, general_spectrum, phase_locked_spectrum
 
-__all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU"]
+__all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU", "ONSET_NU",
+           "EDGE_FRACTION", "mode_localization_right", "mode_region"]
 
 METHODS = ("phase-locked", "general")
 START_NU = 2e-3  # where the branch is started from the onset profile (PHYSICS.md section 7)
+ONSET_NU = 1e-12  # nu_s <= ONSET_NU * c2 is the onset itself, to round-off of omega - s chi: only psi = 0 there
+EDGE_FRACTION = 0.5  # a mode with more than this fraction of its norm in an end quarter is an edge mode there
 
 # atlas variables computed per point: name -> dtype
 VARIABLES = {
@@ -32,6 +43,7 @@ VARIABLES = {
     "edge_amplitude": "float64",
     "localization": "float64",
     "mode_localization": "float64",
+    "mode_localization_right": "float64",
     "newton_iterations": "int32",
     "residual": "float64",
     "status": "int8",
@@ -71,6 +83,10 @@ class EdgeState:
         w = np.abs(self.psi) ** 2
         return float(w[: self.lattice.quarter].sum() / w.sum())
 
+    @property
+    def mode_localization_right(self) -> float:
+        return mode_localization_right(self.spectrum, self.lattice)
+
     def mode_psi(self) -> np.ndarray | None:
         """The leading eigenmode as a complex perturbation of psi (unit norm, real part of the mode)."""
         if self.spectrum is None or self.spectrum.mode is None:
@@ -85,6 +101,32 @@ class EdgeState:
         d = du + 1j * dv
         n = np.linalg.norm(d)
         return d / n if n > 0 else d
+
+
+def mode_localization_right(spec: Spectrum | None, lat: Lattice) -> float:
+    """Fraction of the leading eigenmode's norm on the last quarter of the sites (the right edge).
+
+    The mirror image of ``Spectrum.mode_localization`` (first quarter); NaN without a mode.
+    """
+    if spec is None or spec.mode is None:
+        return float("nan")
+    w = np.sum(np.abs(np.asarray(spec.mode)) ** 2, axis=0)
+    tot = float(w.sum())
+    return float(w[-lat.quarter:].sum() / tot) if tot > 0 else float("nan")
+
+
+def mode_region(left, right, fraction: float = EDGE_FRACTION):
+    """Where the leading mode lives: ``"left_edge"``, ``"right_edge"`` or ``"bulk"`` (numpy string array).
+
+    ``left`` and ``right`` are ``mode_localization`` and ``mode_localization_right``: more than ``fraction`` of
+    the norm in the first (last) quarter makes a left (right) edge mode; otherwise the mode is spread over the
+    bulk of the lattice. NaN (no mode) gives ``""``. A diagnostic of the mode's shape, not a verdict on the
+    instability (PHYSICS.md section 5: only the lattice size tells a finite-size instability).
+    """
+    left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
+    out = np.where(left > fraction, "left_edge", np.where(right > fraction, "right_edge", "bulk"))
+    out = np.where(np.isnan(left) | np.isnan(right), "", out)
+    return out[()] if out.ndim == 0 else out
 
 
 @dataclass
@@ -104,12 +146,30 @@ def _empty_arrays(n: int) -> dict[str, np.ndarray]:
     return out
 
 
+def _newton_start(problem, x0: np.ndarray, p0: float, settings: Settings, min_power: float) -> np.ndarray:
+    """The start profile corrected by Newton at the start parameter, unless that falls onto the trivial state.
+
+    The onset profile is exact only as nu -> 0; at nu = START_NU and c1 near c2 it is off by a few per cent, and a
+    continuation started from it rejects every step as a jump (the corrector moves far from the predictor).
+    """
+    r = newton(lambda y: problem.residual(y, p0), lambda y: problem.jacobian(y, p0), banded_solver(*problem.bands),
+               x0, tol=settings.tol, max_iter=settings.max_iter)
+    if r.converged and np.all(np.isfinite(r.x)) and float(np.dot(r.x, r.x)) >= 0.5 * min_power:
+        return r.x
+    return x0
+
+
 def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: int = 50, c2: float = 1.0,
                boundary: str = "paper", method: str = "phase-locked", tol: float = 1e-10, max_iter: int = 30,
                keep_states: bool = False, with_mode: bool = True) -> LineResult:
     """All atlas variables along an omega line at fixed (c1, h, Gamma, branch), as numpy arrays.
 
-    Every point gets a status; a point that cannot be computed is data, never an exception.
+    Every point gets a status; a point that cannot be computed is data, never an exception. A point with
+    nu_s <= ``ONSET_NU`` c2 is the onset itself (an omega grid point at s chi gives nu_s ~ 1e-17 by round-off):
+    only the trivial state exists there, so it is ``below_onset`` on both branches. A converged state whose power
+    is far below the onset slope times nu_s is the trivial state and never ``ok``. On the open chain, points with
+    nu_s <= ``HYBRIDIZATION_FACTOR`` delta (``workers.open_chain``) are ``edge_modes_hybridized``, and the others
+    get the left-edge state, reached from the paper-boundary state (``workers.open_chain.follow_left_edge``).
     """
     omega = np.asarray(omega, dtype=float)
     n = omega.size
@@ -128,10 +188,13 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         return LineResult(arrays)
     chi = cf.chi(h, gamma)
     nu = omega - branch * chi
-    above = nu > 0
+    above = nu > ONSET_NU * c2
     status[~above] = st.BELOW_ONSET
-    arrays["power_paper"][:] = cf.paper_power(nu, c1, c2)
-    arrays["power_paper"][~above] = np.nan
+    if boundary == "open":
+        delta = cf.open_edge_splitting(c1, c2, cells)
+        hybridized = above & (nu <= HYBRIDIZATION_FACTOR * delta)
+        status[hybridized] = st.EDGE_MODES_HYBRIDIZED
+        above &= ~hybridized
     order = np.flatnonzero(above)
     order = order[np.argsort(nu[order], kind="stable")]
     if order.size == 0:
@@ -140,7 +203,9 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
     uniq_omega, inverse = np.unique(omega[order], return_inverse=True)
     uniq = uniq_omega - branch * chi
     nu_start = min(START_NU, float(uniq[0]))
-    phi0 = cf.onset_profile(nu_start, lat.sites, c1, c2)
+    # the branch is started on the paper boundary (one edge); the open chain takes its left-edge state from there
+    paper = lat if boundary == "paper" else make_lattice(cells, c1, c2, "paper")
+    phi0 = cf.onset_profile(nu_start, paper.sites, c1, c2)
     slope = cf.onset_slope(c1, c2)
 
     def power_of(x):
@@ -155,20 +220,22 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
     settings = Settings(tol=tol, max_iter=max_iter, accept=accept)
     z = cf.zeta(h, gamma, branch) if not (h == 0 and gamma == 0) else 1.0 + 0j
     if method == "phase-locked":
-        problem = PhaseLockedProblem(lat)
+        problem, open_problem = PhaseLockedProblem(paper), PhaseLockedProblem(lat)
         x_start, p_start, targets = phi0, nu_start, uniq
     else:
-        problem = GeneralProblem(lat, gamma, h)
+        problem, open_problem = GeneralProblem(paper, gamma, h), GeneralProblem(lat, gamma, h)
         psi0 = z * phi0
-        x_start = np.empty(2 * lat.sites)
+        x_start = np.empty(2 * paper.sites)
         x_start[0::2], x_start[1::2] = psi0.real, psi0.imag
         p_start = nu_start + branch * chi
         targets = uniq_omega  # the omega grid itself, so that both paths solve at the same omega
+    x_start = _newton_start(problem, x_start, p_start, settings, slope * nu_start)
     cont = Continuation(problem, x_start, p_start, targets, settings)
-    results: dict[int, tuple] = {}
-    for hit in cont:
-        results[hit.index] = (hit.x, hit.newton)
-    rep = cont.report
+    if boundary == "paper":
+        results = {hit.index: (hit.x, hit.newton) for hit in cont}
+        rep = cont.report
+    else:
+        results, rep = follow_left_edge(cont, open_problem, 1 if method == "phase-locked" else 2, targets, settings)
     folded = bool(rep.folds) and "turned back" in rep.reason
     states: list[EdgeState] = []
     for k, idx in enumerate(order):
@@ -182,26 +249,33 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         x, nres = results[u]
         if method == "phase-locked":
             psi = z * x
+        else:
+            psi = x[0::2] + 1j * x[1::2]
+        p = float(np.sum(np.abs(psi) ** 2))
+        if not p >= 1e-3 * slope * float(uniq[u]):
+            status[idx] = st.NOT_CONVERGED  # fell onto the trivial state: never a result
+            if keep_states:
+                states.append(EdgeState(st.NOT_CONVERGED, w, c1, h, gamma, branch, lat, method,
+                                        message=f"Newton fell onto the trivial state (P = {p:.3g})"))
+            continue
+        if method == "phase-locked":
             spec = phase_locked_spectrum(x, lat, float(uniq[u]), chi, gamma, branch, with_mode=with_mode)
             resid_full = general_residual(np.ravel(np.column_stack([psi.real, psi.imag])), lat, w, gamma, h)
             residual = max(float(np.max(np.abs(phase_locked_residual(x, lat, float(uniq[u]))))),
                            float(np.max(np.abs(resid_full))))
         else:
-            psi = x[0::2] + 1j * x[1::2]
             spec = general_spectrum(x, lat, w, gamma, h, with_mode=with_mode)
             residual = float(np.max(np.abs(general_residual(x, lat, w, gamma, h))))
-        p = float(np.sum(np.abs(psi) ** 2))
-        if p < 0.1 * slope * float(uniq[u]) * 1e-2:
-            status[idx] = st.NOT_CONVERGED  # fell onto the trivial state
-            continue
         wts = np.abs(psi) ** 2
         status[idx] = st.OK
         arrays["power"][idx] = p
+        arrays["power_paper"][idx] = cf.paper_power(float(uniq[u]), c1, c2)
         arrays["max_re_lambda"][idx] = spec.leading.real
         arrays["leading_imag"][idx] = abs(spec.leading.imag)
         arrays["edge_amplitude"][idx] = abs(psi[0])
         arrays["localization"][idx] = float(wts[: lat.quarter].sum() / wts.sum())
         arrays["mode_localization"][idx] = spec.mode_localization
+        arrays["mode_localization_right"][idx] = mode_localization_right(spec, lat)
         arrays["newton_iterations"][idx] = nres.iterations
         arrays["residual"][idx] = residual
         if keep_states:
@@ -219,4 +293,23 @@ def solve_point(omega: float, c1: float, h: float, gamma: float, branch: int, **
         return line.states[0]
     status = int(line.arrays["status"][0])
     return EdgeState(status, float(omega), c1, h, gamma, branch, lat, method,
-                     message=line.report.reason if line.report else "")
+                     message=line.report.reason if line.report else _status_message(status, omega, lat, h, gamma,
+                                                                                     branch))
+
+
+def _status_message(status: int, omega: float, lat: Lattice, h: float, gamma: float, branch: int) -> str:
+    """Why a point has no state, in one line (for ``sweep point``)."""
+    if status == st.BELOW_ONSET:
+        nu = float(cf.nu_of_omega(omega, h, gamma, branch))
+        return (f"nu_s = {nu:.3g} is at or below the onset (nu_s <= {ONSET_NU:g} c2 counts as the onset): "
+                "only the trivial state exists")
+    if status == st.EDGE_MODES_HYBRIDIZED:
+        nu = float(cf.nu_of_omega(omega, h, gamma, branch))
+        delta = cf.open_edge_splitting(lat.c1, lat.c2, lat.cells)
+        return (f"nu_s = {nu:.3g} <= {HYBRIDIZATION_FACTOR:g} delta = {HYBRIDIZATION_FACTOR * delta:.3g}: the two edge "
+                f"modes of the open chain hybridize (splitting delta = {delta:.3g}); no separate left-edge state")
+    if status == st.NOT_TOPOLOGICAL:
+        return "c1 >= c2: no topological edge mode at the left end"
+    if status == st.NO_PHASE_LOCKED:
+        return "|h| < Gamma: no phase-locked stationary state"
+    return ""
