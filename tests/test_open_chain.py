@@ -25,7 +25,7 @@ from workers.lattice import (
 from workers.newton import banded_solver, newton
 from workers.open_chain import HYBRIDIZATION_FACTOR, pad_paper_state
 from workers.stability import general_spectrum, phase_locked_spectrum
-from workers.states import ONSET_NU, mode_region, solve_line, solve_point
+from workers.states import ONSET_NU, OPEN_ENTRY_FACTOR, mode_region, open_edges_separated, solve_line, solve_point
 
 METHODS = ("phase-locked", "general")
 RTOL_POWER = 1e-9  # the two solver paths, as on the paper boundary (tests/test_paths_agree.py)
@@ -255,6 +255,43 @@ def test_hybridized_status_exactly_where_nu_is_of_the_order_of_the_splitting():
     assert (p["status"] == st.OK).all()
     s = solve_point(float(nu[1]), c1, 0.0, 0.0, 1, cells=cells, boundary="open")
     assert s.status == st.EDGE_MODES_HYBRIDIZED and "hybridize" in s.message
+
+
+@pytest.mark.parametrize("cells,c1", [(10, 0.6), (10, 0.8), (20, 0.8), (20, 0.9), (50, 0.95)])
+def test_no_open_line_is_not_converged_where_the_edges_separate(cells, c1):
+    """The issue's failing range (c1 >= 0.9 at 50 cells, >= 0.8 at 20, >= 0.6 at 10): every point above
+    10 delta has the left-edge state, on both branches."""
+    assert open_edges_separated(c1, 1.0, cells)
+    omega = np.linspace(-0.1, 0.6, 29)
+    delta = cf.open_edge_splitting(c1, 1.0, cells)
+    for branch in (1, -1):
+        a = solve_line(omega, c1, 0.05, 0.04, branch, cells=cells, boundary="open", with_mode=False).arrays
+        nu = np.asarray(cf.nu_of_omega(omega, 0.05, 0.04, branch))
+        assert list(a["status"][nu > HYBRIDIZATION_FACTOR * delta]) == [st.OK] * int((nu > 10 * delta).sum())
+        ok = a["status"] == st.OK
+        assert ok.sum() >= 5
+        # the first state is the left-edge one: as localized as the paper-boundary state (a two-edge state has
+        # about half of that in the first quarter, a right-edge state none)
+        k = np.flatnonzero(ok)[0]
+        p = solve_line(omega[k:k + 1], c1, 0.05, 0.04, branch, cells=cells, with_mode=False).arrays
+        assert a["localization"][k] > 0.8 * p["localization"][0]
+
+
+@pytest.mark.parametrize("cells,c1", [(10, 0.9), (20, 0.95), (50, 0.97)])
+def test_too_short_open_chain_is_hybridized_on_the_whole_line(cells, c1):
+    """4 delta >= c2 - c1: the left-edge state would separate only inside the band, where no state is an edge
+    state; the whole line says so rather than reporting a two-edge state (or not_converged)."""
+    delta = cf.open_edge_splitting(c1, 1.0, cells)
+    assert OPEN_ENTRY_FACTOR * delta >= 1.0 - c1 and not open_edges_separated(c1, 1.0, cells)
+    omega = np.linspace(-0.1, 0.6, 15)
+    a = solve_line(omega, c1, 0.05, 0.04, -1, cells=cells, boundary="open", with_mode=False).arrays
+    nu = np.asarray(cf.nu_of_omega(omega, 0.05, 0.04, -1))
+    assert (a["status"][nu > ONSET_NU] == st.EDGE_MODES_HYBRIDIZED).all()
+    s = solve_point(0.5, c1, 0.05, 0.04, -1, cells=cells, boundary="open")
+    assert s.status == st.EDGE_MODES_HYBRIDIZED and "every nu" in s.message
+    # the paper boundary (one edge) has its states there
+    p = solve_line(omega, c1, 0.05, 0.04, -1, cells=cells, with_mode=False).arrays
+    assert (p["status"][nu > ONSET_NU] == st.OK).sum() >= 10
 
 
 @pytest.mark.parametrize("c1,cells", [(0.5, 10), (0.7, 20)])

@@ -27,11 +27,13 @@ from workers.problems import GeneralProblem, PhaseLockedProblem
 from workers.stability import Spectrum, general_spectrum, phase_locked_spectrum
 
 __all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU", "ONSET_NU",
-           "EDGE_FRACTION", "mode_localization_right", "mode_region"]
+           "OPEN_ENTRY_FACTOR", "EDGE_FRACTION", "open_edges_separated", "mode_localization_right", "mode_region"]
 
 METHODS = ("phase-locked", "general")
 START_NU = 2e-3  # where the branch is started from the onset profile (PHYSICS.md section 7)
 ONSET_NU = 1e-12  # nu_s <= ONSET_NU * c2 is the onset itself, to round-off of omega - s chi: only psi = 0 there
+OPEN_ENTRY_FACTOR = 4.0  # the open chain's left-edge state is entered at this * delta (or
+# START_NU, the larger) when the line starts higher up the branch
 EDGE_FRACTION = 0.5  # a mode with more than this fraction of its norm in an end quarter is an edge mode there
 
 # atlas variables computed per point: name -> dtype
@@ -101,6 +103,15 @@ class EdgeState:
         d = du + 1j * dv
         n = np.linalg.norm(d)
         return d / n if n > 0 else d
+
+
+def open_edges_separated(c1: float, c2: float, cells: int) -> bool:
+    """True if the open chain's left-edge state can be entered inside the gap: OPEN_ENTRY_FACTOR delta < c2 - c1.
+
+    On a shorter chain (c1 = 0.95 at 20 cells, 0.9 at 10, 0.97 at 50) the left-edge state would separate from the
+    two-edge states only inside the band, where no state is an edge state: the whole line is edge_modes_hybridized.
+    """
+    return OPEN_ENTRY_FACTOR * cf.open_edge_splitting(c1, c2, cells) < c2 - c1
 
 
 def mode_localization_right(spec: Spectrum | None, lat: Lattice) -> float:
@@ -193,6 +204,8 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
     if boundary == "open":
         delta = cf.open_edge_splitting(c1, c2, cells)
         hybridized = above & (nu <= HYBRIDIZATION_FACTOR * delta)
+        if not open_edges_separated(c1, c2, cells):
+            hybridized = above.copy()
         status[hybridized] = st.EDGE_MODES_HYBRIDIZED
         above &= ~hybridized
     order = np.flatnonzero(above)
@@ -230,12 +243,20 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         p_start = nu_start + branch * chi
         targets = uniq_omega  # the omega grid itself, so that both paths solve at the same omega
     x_start = _newton_start(problem, x_start, p_start, settings, slope * nu_start)
-    cont = Continuation(problem, x_start, p_start, targets, settings)
     if boundary == "paper":
+        cont = Continuation(problem, x_start, p_start, targets, settings)
         results = {hit.index: (hit.x, hit.newton) for hit in cont}
         rep = cont.report
     else:
-        results, rep = follow_left_edge(cont, open_problem, 1 if method == "phase-locked" else 2, targets, settings)
+        # enter the open chain low on the branch, where the padded paper state is close to the left-edge state
+        # (deep in the band it is not), but well above the hybridization: at OPEN_ENTRY_FACTOR delta or START_NU
+        nu_entry = max(OPEN_ENTRY_FACTOR * delta, START_NU)
+        extra = nu_entry < float(uniq[0])
+        p_entry = nu_entry if method == "phase-locked" else nu_entry + branch * chi
+        walk = np.concatenate([[p_entry], targets]) if extra else targets
+        cont = Continuation(problem, x_start, p_start, walk, settings)
+        found, rep = follow_left_edge(cont, open_problem, 1 if method == "phase-locked" else 2, walk, settings)
+        results = {k - 1: v for k, v in found.items() if k > 0} if extra else found
     folded = bool(rep.folds) and "turned back" in rep.reason
     states: list[EdgeState] = []
     for k, idx in enumerate(order):
@@ -306,6 +327,10 @@ def _status_message(status: int, omega: float, lat: Lattice, h: float, gamma: fl
     if status == st.EDGE_MODES_HYBRIDIZED:
         nu = float(cf.nu_of_omega(omega, h, gamma, branch))
         delta = cf.open_edge_splitting(lat.c1, lat.c2, lat.cells)
+        if not open_edges_separated(lat.c1, lat.c2, lat.cells):
+            return (f"the two edge modes of this open chain hybridize at every nu: {OPEN_ENTRY_FACTOR:g} delta = "
+                    f"{OPEN_ENTRY_FACTOR * delta:.3g} >= c2 - c1 (splitting delta = {delta:.3g}); no separate "
+                    "left-edge state")
         return (f"nu_s = {nu:.3g} <= {HYBRIDIZATION_FACTOR:g} delta = {HYBRIDIZATION_FACTOR * delta:.3g}: the two edge "
                 f"modes of the open chain hybridize (splitting delta = {delta:.3g}); no separate left-edge state")
     if status == st.NOT_TOPOLOGICAL:
