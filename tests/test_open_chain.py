@@ -120,7 +120,7 @@ def test_right_edge_linear_mode_of_the_open_chain(method):
     assert s.status == st.OK
     assert s.localization > 0.9999  # the soliton itself sits on the left edge
     pair = cf.edge_eigenvalues_zero(omega, h, gamma)  # [-Gamma + sqrt(h^2 - w^2), -Gamma - sqrt(...)]
-    assert pair[0].real > 0  # |omega| < chi: unstable
+    assert abs(pair[0] - 0.00899) < 1e-5  # |omega| < chi: unstable (the value docs/open_chain.md quotes)
     lam = s.spectrum.eigenvalues
     for p in pair:
         assert np.min(np.abs(lam - p)) < 1e-9
@@ -176,6 +176,10 @@ def test_open_chain_left_edge_state_equals_the_paper_boundary_state():
         # in the band the state reaches the far end and the two boundaries do differ (the comparison can fail)
         band = nu > 0.52
         assert band.sum() >= 3 and (np.abs(op["power"][band] / pa["power"][band] - 1) > 1e-3).all()
+        # the same states, yet different bulk bands (2N vs 2N - 1 sites): max Re lambda differs somewhere in the gap
+        # (the right edge's own mode aside, |omega| < chi)
+        gap_out = gap & (np.abs(omega) > cf.chi(h, gamma))
+        assert np.max(np.abs(op["max_re_lambda"][gap_out] - pa["max_re_lambda"][gap_out])) > 1e-5
         lines[method] = op
     _assert_paths_agree(lines["phase-locked"], lines["general"])
 
