@@ -69,6 +69,15 @@ def test_edge_splitting_closed_form_is_the_smallest_eigenvalue_of_k(c1, cells):
         assert_allclose(delta, (1 - c1 * c1) * c1**cells, rtol=1e-3)
 
 
+@pytest.mark.parametrize("c1,c2,cells", [(0.9, 2.0, 8), (1.5, 2.5, 12)])
+def test_edge_splitting_scales_with_c2(c1, c2, cells):
+    """delta(c1, c2, N) = c2 delta(c1/c2, 1, N), and it is the eigenvalue of K at c2 != 1 too."""
+    delta = cf.open_edge_splitting(c1, c2, cells)
+    assert_allclose(delta, c2 * cf.open_edge_splitting(c1 / c2, 1.0, cells), rtol=1e-10)
+    e = np.linalg.eigvalsh(make_lattice(cells, c1, c2, "open").k_dense())
+    assert_allclose(np.min(np.abs(e)), delta, rtol=1e-9)
+
+
 def test_edge_splitting_below_round_off_is_still_resolved():
     """At c1 = 0.5, N = 50 delta ~ 7e-16 is below the round-off of an eigensolver; the closed form still has it."""
     delta = cf.open_edge_splitting(0.5, 1.0, 50)
