@@ -249,10 +249,11 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         rep = cont.report
     else:
         # enter the open chain low on the branch, where the padded paper state is close to the left-edge state
-        # (deep in the band it is not), but well above the hybridization: at OPEN_ENTRY_FACTOR delta or START_NU
+        # (deep in the band it is not), yet above the pitchfork at 2 delta where that state appears: at
+        # OPEN_ENTRY_FACTOR delta, or START_NU if larger
         nu_entry = max(OPEN_ENTRY_FACTOR * delta, START_NU)
-        extra = nu_entry < float(uniq[0])
         p_entry = nu_entry if method == "phase-locked" else nu_entry + branch * chi
+        extra = p_entry < float(targets[0])
         walk = np.concatenate([[p_entry], targets]) if extra else targets
         cont = Continuation(problem, x_start, p_start, walk, settings)
         found, rep = follow_left_edge(cont, open_problem, 1 if method == "phase-locked" else 2, walk, settings)
