@@ -8,7 +8,9 @@ Boundaries
 ----------
 ``"paper"``  (eq:numerical_bc, b_0 = b_N = 0): M = 2N - 1 sites a_1, b_1, ..., b_{N-1}, a_N;
              first bond c1, last bond c2. One topological (left) edge when c1 < c2.
-``"open"``   the plain open chain of 2N sites; first and last bonds c1, so both ends are topological.
+``"open"``   the plain open chain of 2N sites; first and last bonds c1, so both ends are topological: an
+             edge mode at each end, split by delta (``closed_forms.open_edge_splitting``), and the chain is
+             mirror symmetric (site j <-> 2N - 1 - j here). docs/open_chain.md says what the atlas computes on it.
 
 Two stationary problems live here (PHYSICS.md sections 1 and 2):
 
