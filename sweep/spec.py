@@ -2,7 +2,7 @@
 
     [lattice]  cells, c2, boundary
     [grid]     omega, c1, h, gamma: a strictly increasing list or {start, stop, num}; branch: 1, -1, "both" or a list
-    [solver]   method, tol, max_iter
+    [solver]   method, tol, max_iter, spectrum, audit_fraction
     [run]      store, c1_per_unit, retries, max_points, window
 
 Everything is checked at the boundary: :func:`load_spec` / :func:`parse_spec` raise
@@ -32,8 +32,8 @@ __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "Campaign
            "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
            "ATLAS_FIELDS", "BYTES_PER_POINT"]
 
-# bytes per grid point on disk, uncompressed: 8 float64 variables, newton_iterations int32, status int8
-BYTES_PER_POINT = 8 * 8 + 4 + 1
+# bytes per grid point on disk, uncompressed: 9 float64 variables, newton_iterations int32, status int8
+BYTES_PER_POINT = 9 * 8 + 4 + 1
 DEFAULT_MAX_POINTS = 100_000_000
 # the parts of a spec that determine the atlas (and its hash)
 ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "run": {"c1_per_unit"}}
@@ -206,6 +206,11 @@ class SolverSpec(BaseModel):
     method: Literal["phase-locked", "general"] = "phase-locked"
     tol: float = Field(1e-10, gt=0, lt=1, allow_inf_nan=False)
     max_iter: int = Field(30, ge=1, le=10_000)
+    # phase-locked eigenvalues: "dense" (LAPACK, the reference) or "structured" (workers.spectrum_structured);
+    # in the hash: the two agree only to round-off
+    spectrum: Literal["dense", "structured"] = "dense"
+    # a fraction of the points recomputed with the dense spectrum; the difference is the spectrum_audit variable
+    audit_fraction: float = Field(0.0, ge=0, le=1, allow_inf_nan=False)
 
 
 class RunSpec(BaseModel):

@@ -77,6 +77,8 @@ VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
                           "units": "1"},
     "newton_iterations": {"long_name": "Newton iterations of the last continuation step", "units": "1"},
     "residual": {"long_name": "max norm of the stationary residual", "units": "1"},
+    "spectrum_audit": {"long_name": "|max Re lambda of the spectrum method - that of the dense path| at the points "
+                                    "audited ([solver] audit_fraction), NaN elsewhere", "units": "1"},
     "status": {"long_name": "status of the grid point", "units": "1", "flag_values": list(st.FLAG_VALUES),
                "flag_meanings": st.FLAG_MEANINGS,
                "comment": "0 (the fill value) means not computed; float variables are NaN where status != ok"},

@@ -80,7 +80,8 @@ def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
     for unit in plan.units():
         arrays = compute_unit(axes["omega"], axes["c1"][unit.c1_start:unit.c1_stop], unit.h, unit.gamma,
                               unit.branch, cells=s.lattice.cells, c2=s.lattice.c2, boundary=s.lattice.boundary,
-                              method=s.solver.method, tol=s.solver.tol, max_iter=s.solver.max_iter)
+                              method=s.solver.method, tol=s.solver.tol, max_iter=s.solver.max_iter,
+                              spectrum=s.solver.spectrum, audit_fraction=s.solver.audit_fraction)
         for name in VARIABLES:
             out[name][unit.selection] = arrays[name][None, None, None]
     return out

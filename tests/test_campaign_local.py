@@ -57,7 +57,7 @@ def test_atlas_dims_variables_attributes_and_flags(finished):
     for name, dtype in VARIABLES.items():
         if np.dtype(dtype).kind == "f":
             assert np.isnan(ds[name].values[status != st.OK]).all(), name
-            if name != "power_paper":  # NaN outside its validity
+            if name not in ("power_paper", "spectrum_audit"):  # NaN outside its validity / where not audited
                 assert np.isfinite(ds[name].values[status == st.OK]).all(), name
 
 

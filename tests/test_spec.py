@@ -45,6 +45,7 @@ def test_hash_covers_the_atlas_not_the_run_settings():
     d["run"].update(store="elsewhere.zarr", retries=5, max_points=10**6)
     assert spec_hash(parse_spec(d)) == spec_hash(base)
     for section, key, value in [("lattice", "cells", 13), ("grid", "h", [0.06]), ("solver", "tol", 1e-9),
+                                ("solver", "spectrum", "structured"), ("solver", "audit_fraction", 0.5),
                                 ("run", "c1_per_unit", 1)]:
         d = copy.deepcopy(SMALL_SPEC)
         d[section][key] = value

@@ -249,7 +249,7 @@ GOLDEN_SCHEMA = {
     "variables": {"max_re_lambda": "float64", "leading_imag": "float64", "power": "float64",
                   "power_paper": "float64", "edge_amplitude": "float64", "localization": "float64",
                   "mode_localization": "float64", "newton_iterations": "int32", "residual": "float64",
-                  "status": "int8"},
+                  "status": "int8", "spectrum_audit": "float64"},
     "flag_values": [0, 1, 2, 3, 4, 5, 6, 7],
     "flag_meanings": "not_computed ok below_onset no_phase_locked_state not_topological not_converged "
                      "branch_ended failed",

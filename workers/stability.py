@@ -20,11 +20,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import get_lapack_funcs
+from scipy.linalg import get_lapack_funcs, solve_banded
 
-from workers.lattice import Lattice, dense_to_banded, linearization_banded, linearization_dense
+from workers.lattice import Lattice, linearization_banded, linearization_dense
+from workers.spectrum_structured import Tracker, ba_bands, bands_to_dense, structured_sigma
 
-__all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_index", "TIE"]
+__all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_index", "TIE", "SPECTRUM_METHODS",
+           "Tracker"]
+
+# how sigma in eig(B A) is computed on the phase-locked path: LAPACK's dense eigenvalues (the reference) or
+# the certified O(M)-per-eigenvalue iteration of workers.spectrum_structured (dense where it cannot certify)
+SPECTRUM_METHODS = ("dense", "structured")
 
 TIE = 1e-9
 
@@ -89,18 +95,45 @@ def _inverse_iteration(ab: np.ndarray, bands: tuple[int, int], shift: complex, n
     return v[:, 0]
 
 
+def _ab_from_bands(bands: np.ndarray) -> np.ndarray:
+    """LAPACK banded storage (2 sub-, 2 super-diagonals) ``ab[2 + i - j, j]`` of the pentadiagonal B A."""
+    m = bands.shape[0]
+    ab = np.zeros((5, m))
+    for k in range(-2, 3):
+        if k >= 0:
+            ab[2 - k, k:] = bands[: m - k, k + 2]
+        else:
+            ab[2 - k, : m + k] = bands[-k:, k + 2]
+    return ab
+
+
 def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, gamma: float, branch: int,
-                          with_mode: bool = True) -> Spectrum:
-    k = lat.k_dense()
+                          with_mode: bool = True, *, method: str = "dense", tracker: Tracker | None = None
+                          ) -> Spectrum:
+    """Spectrum of the phase-locked state ``zeta_s phi`` (PHYSICS.md section 2).
+
+    lambda = -Gamma +- sqrt(Gamma^2 - sigma), sigma in eig(B A).
+
+    ``method`` picks how sigma in eig(B A) is computed (:data:`SPECTRUM_METHODS`): ``"dense"`` is LAPACK's
+    eigenvalues of the M x M matrix (the reference); ``"structured"`` is the certified simultaneous iteration
+    of :mod:`workers.spectrum_structured`, warm-started from ``tracker`` (the previous points of the same
+    omega line), dense where it cannot certify. Both return all 2M eigenvalues. The leading eigenmode comes
+    from inverse iteration with a banded LU of B A (O(M)), whatever the method.
+    """
+    if method not in SPECTRUM_METHODS:
+        raise ValueError(f"`method` must be one of {SPECTRUM_METHODS} (got {method!r}).")
     p2 = phi * phi
-    a = k + np.diag(p2 - (nu + 2 * branch * chi))
-    b = k + np.diag(3 * p2 - nu)
-    ba = b @ a
-    sigma = np.linalg.eigvals(ba)
+    a_diag = p2 - (nu + 2 * branch * chi)
+    b_diag = 3 * p2 - nu
+    bands = ba_bands(a_diag, b_diag, lat.kappa)
+    if method == "dense":
+        sigma = np.linalg.eigvals(bands_to_dense(bands))
+    else:
+        sigma, _ = structured_sigma(bands, nu, tracker)
     if chi == 0.0:
         # A phi = 0 exactly: the phase mode has sigma = 0
         j = int(np.argmin(np.abs(sigma)))
-        if abs(sigma[j]) < 1e-8 * max(1.0, np.abs(ba).max()):
+        if abs(sigma[j]) < 1e-8 * max(1.0, float(np.abs(bands).max())):
             sigma[j] = 0.0
     root = np.sqrt(gamma * gamma - sigma.astype(complex))
     lam_plus = -gamma + root
@@ -110,13 +143,17 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     mode = None
     mloc = float("nan")
     if with_mode:
-        y = _inverse_iteration(dense_to_banded(ba, 2, 2), (2, 2), sigma[j], lat.sites)
+        y = _inverse_iteration(_ab_from_bands(bands), (2, 2), sigma[j], lat.sites)
         if abs(leading) > 1e-8:
-            x = (a @ y) / leading
+            x = (lat.apply_k(y) + a_diag * y) / leading
         else:
+            bb = np.zeros((3, lat.sites))
+            bb[0, 1:] = lat.kappa
+            bb[1] = b_diag
+            bb[2, :-1] = lat.kappa
             try:
-                x = -(leading + 2 * gamma) * np.linalg.solve(b, y)
-            except np.linalg.LinAlgError:
+                x = -(leading + 2 * gamma) * solve_banded((1, 1), bb, y, check_finite=False)
+            except (np.linalg.LinAlgError, ValueError):
                 x = np.zeros_like(y)
             if not np.all(np.isfinite(x)) or np.linalg.norm(x) > 1e8 * np.linalg.norm(y):
                 x = np.zeros_like(y)

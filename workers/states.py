@@ -16,9 +16,10 @@ from workers import status as st
 from workers.continuation import Continuation, ContinuationReport, Settings
 from workers.lattice import Lattice, general_residual, make_lattice, phase_locked_residual
 from workers.problems import GeneralProblem, PhaseLockedProblem
-from workers.stability import Spectrum, general_spectrum, phase_locked_spectrum
+from workers.stability import SPECTRUM_METHODS, Spectrum, Tracker, general_spectrum, phase_locked_spectrum
 
-__all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU"]
+__all__ = ["METHODS", "VARIABLES", "audit_mask", "line_seed", "EdgeState", "LineResult", "solve_line", "solve_point",
+           "START_NU"]
 
 METHODS = ("phase-locked", "general")
 START_NU = 2e-3  # where the branch is started from the onset profile (PHYSICS.md section 7)
@@ -35,7 +36,22 @@ VARIABLES = {
     "newton_iterations": "int32",
     "residual": "float64",
     "status": "int8",
+    "spectrum_audit": "float64",  # |max Re lambda (spectrum method) - max Re lambda (dense)| at audited points
 }
+
+
+def audit_mask(n: int, fraction: float, seed: int) -> np.ndarray:
+    """Which of ``n`` points are recomputed with the dense spectrum: a reproducible random ``fraction``."""
+    if fraction <= 0:
+        return np.zeros(n, dtype=bool)
+    return np.random.default_rng(seed).random(n) < fraction
+
+
+def line_seed(c1: float, h: float, gamma: float, branch: int) -> int:
+    """A seed fixed by the omega line (so a re-run audits the same points), independent of the process."""
+    import zlib
+
+    return zlib.crc32(np.array([c1, h, gamma, branch], dtype=float).tobytes())
 
 
 @dataclass
@@ -106,10 +122,14 @@ def _empty_arrays(n: int) -> dict[str, np.ndarray]:
 
 def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: int = 50, c2: float = 1.0,
                boundary: str = "paper", method: str = "phase-locked", tol: float = 1e-10, max_iter: int = 30,
-               keep_states: bool = False, with_mode: bool = True) -> LineResult:
+               keep_states: bool = False, with_mode: bool = True, spectrum: str = "dense",
+               audit_fraction: float = 0.0) -> LineResult:
     """All atlas variables along an omega line at fixed (c1, h, Gamma, branch), as numpy arrays.
 
     Every point gets a status; a point that cannot be computed is data, never an exception.
+    ``spectrum`` is the phase-locked eigenvalue method (``workers.stability.SPECTRUM_METHODS``);
+    ``audit_fraction`` of the computed points (a random choice seeded by the line) are recomputed with the
+    dense method and get ``spectrum_audit`` = |difference of max Re lambda| (NaN elsewhere).
     """
     omega = np.asarray(omega, dtype=float)
     n = omega.size
@@ -119,6 +139,8 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         raise ValueError(f"`method` must be one of {METHODS} (got {method!r}).")
     if branch not in (1, -1):
         raise ValueError(f"`branch` must be 1 or -1 (got {branch!r}).")
+    if spectrum not in SPECTRUM_METHODS:
+        raise ValueError(f"`spectrum` must be one of {SPECTRUM_METHODS} (got {spectrum!r}).")
     lat = make_lattice(cells, c1, c2, boundary)
     if not c1 < c2:
         status[:] = st.NOT_TOPOLOGICAL
@@ -171,6 +193,8 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
     rep = cont.report
     folded = bool(rep.folds) and "turned back" in rep.reason
     states: list[EdgeState] = []
+    tracker = Tracker()
+    audited = audit_mask(n, audit_fraction, line_seed(c1, h, gamma, branch))
     for k, idx in enumerate(order):
         u = inverse[k]
         w = float(omega[idx])
@@ -182,7 +206,11 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
         x, nres = results[u]
         if method == "phase-locked":
             psi = z * x
-            spec = phase_locked_spectrum(x, lat, float(uniq[u]), chi, gamma, branch, with_mode=with_mode)
+            spec = phase_locked_spectrum(x, lat, float(uniq[u]), chi, gamma, branch, with_mode=with_mode,
+                                         method=spectrum, tracker=tracker)
+            if audited[idx]:
+                ref = phase_locked_spectrum(x, lat, float(uniq[u]), chi, gamma, branch, with_mode=False)
+                arrays["spectrum_audit"][idx] = abs(ref.leading.real - spec.leading.real)
             resid_full = general_residual(np.ravel(np.column_stack([psi.real, psi.imag])), lat, w, gamma, h)
             residual = max(float(np.max(np.abs(phase_locked_residual(x, lat, float(uniq[u]))))),
                            float(np.max(np.abs(resid_full))))

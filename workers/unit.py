@@ -17,7 +17,7 @@ __all__ = ["compute_unit", "VARIABLES"]
 
 def compute_unit(omega, c1_values, h: float, gamma: float, branch: int, *, cells: int = 50, c2: float = 1.0,
                  boundary: str = "paper", method: str = "phase-locked", tol: float = 1e-10,
-                 max_iter: int = 30) -> dict[str, np.ndarray]:
+                 max_iter: int = 30, spectrum: str = "dense", audit_fraction: float = 0.0) -> dict[str, np.ndarray]:
     """Atlas variables of one unit, each an array of shape (len(c1_values), len(omega)).
 
     Also returns ``"compute_seconds"`` (a float: the unit's own compute time, for the overhead figures).
@@ -29,7 +29,8 @@ def compute_unit(omega, c1_values, h: float, gamma: float, branch: int, *, cells
     out = {name: np.empty((c1_values.size, omega.size), dtype=dtype) for name, dtype in VARIABLES.items()}
     for i, c1 in enumerate(c1_values):
         line = solve_line(omega, float(c1), float(h), float(gamma), int(branch), cells=cells, c2=c2,
-                          boundary=boundary, method=method, tol=tol, max_iter=max_iter)
+                          boundary=boundary, method=method, tol=tol, max_iter=max_iter, spectrum=spectrum,
+                          audit_fraction=audit_fraction)
         for name in VARIABLES:
             out[name][i] = line.arrays[name]
     out["compute_seconds"] = time.perf_counter() - t0
