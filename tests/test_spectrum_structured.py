@@ -13,7 +13,6 @@ import pytest
 import xarray as xr
 
 from tests.conftest import run_sweep, spec_dict, write_spec
-from workers import closed_forms as cf
 from workers import spectrum_structured as ss
 from workers import status as st
 from workers.states import audit_mask, line_seed, solve_line
@@ -99,7 +98,7 @@ def test_phase_mode_is_zero_on_the_structured_path():
     b = solve_line(omega, 0.3, 0.0, 0.0, 1, cells=20, with_mode=False).arrays
     ok = b["status"] == st.OK
     np.testing.assert_allclose(a["max_re_lambda"][ok], b["max_re_lambda"][ok], atol=1e-9)
-    assert cf.chi(0.04, 0.04) == 0.0  # chi = 0 also for |h| = Gamma: the same exact zero applies there
+    assert np.all(a["max_re_lambda"][ok] >= 0)  # the double zero is there, never split to a negative real part
 
 
 @pytest.mark.cluster

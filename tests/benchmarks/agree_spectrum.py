@@ -1,0 +1,56 @@
+"""Agreement of the structured spectrum path with the dense one on a set of omega lines.
+
+    python tests/benchmarks/agree_spectrum.py [--cells 20 40 80] [--points 25]
+
+Lines: both branches and the conservative case, c1 from deep in the topological phase to near the band
+edge (c1 -> c2 makes the gap c2 - c1 small), omega over each branch's whole range (so across the stability
+boundaries and up to the band edge). Prints the number of points compared, the largest
+|difference of max Re lambda| (target 1e-9), the number of points whose leading eigenvalue changed type
+(real / complex pair), and the fraction the structured path certified (the rest fell back to dense).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from workers import spectrum_structured as ss  # noqa: E402
+from workers import status as st  # noqa: E402
+from workers.states import solve_line  # noqa: E402
+
+CASES = [(0.0, 0.0, 1), (0.05, 0.04, 1), (0.05, 0.04, -1), (-0.05, 0.04, -1)]  # (h, Gamma, branch)
+C1 = (0.3, 0.6, 0.85, 0.95)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cells", type=int, nargs="+", default=[20, 40, 80])
+    ap.add_argument("--points", type=int, default=25)
+    args = ap.parse_args()
+    n = worst = flips = 0
+    for k in ss.STATS:
+        ss.STATS[k] = 0
+    for cells in args.cells:
+        for h, gamma, branch in CASES:
+            for c1 in C1:
+                omega = np.linspace(-0.1, 1.0 - c1 + 0.1, args.points)
+                d = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False).arrays
+                f = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False, spectrum="structured").arrays
+                ok = d["status"] == st.OK
+                assert np.array_equal(ok, f["status"] == st.OK)
+                n += int(ok.sum())
+                worst = max(worst, float(np.max(np.abs(d["max_re_lambda"][ok] - f["max_re_lambda"][ok]),
+                                                initial=0.0)))
+                flips += int(np.sum((d["leading_imag"][ok] > 1e-7) != (f["leading_imag"][ok] > 1e-7)))
+    cert = 1 - (ss.STATS["dense_start"] + ss.STATS["dense_fallback"]) / max(1, ss.STATS["points"])
+    print(f"{n} points at cells {args.cells}: max |d max Re lambda| {worst:.1e} (target 1e-9), "
+          f"{flips} type changes, certified {100 * cert:.1f}% of points (the rest computed densely)")
+
+
+if __name__ == "__main__":
+    main()
