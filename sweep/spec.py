@@ -30,7 +30,7 @@ from sweep.errors import SpecError
 
 __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "CampaignSpec", "SizeEstimate",
            "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
-           "ATLAS_FIELDS", "BYTES_PER_POINT"]
+           "ATLAS_FIELDS", "BYTES_PER_POINT", "loads_spec_text", "nesting_depth", "MAX_SPEC_DEPTH"]
 
 # bytes per grid point on disk, uncompressed: 8 float64 variables, newton_iterations int32, status int8
 BYTES_PER_POINT = 8 * 8 + 4 + 1
@@ -39,6 +39,28 @@ DEFAULT_MAX_POINTS = 100_000_000
 ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "run": {"c1_per_unit"}}
 
 _FROZEN = ConfigDict(extra="forbid", frozen=True, strict=True)
+# above this many values a range is not checked for float resolution here (the size check refuses it first)
+MAX_AXIS_NUM = 2**40
+# the deepest nesting a spec needs is 3 (a table, an axis table, its keys); a body nested deeper is refused
+MAX_SPEC_DEPTH = 8
+
+
+def _short(v: Any) -> str:
+    """``repr(v)``, shortened (a 5,000-digit integer is named by its digit count, not printed)."""
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 10**20:
+        return f"an integer of {len(str(abs(v)))} digits"
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _to_float(v: int | float, what: str) -> float:
+    try:
+        value = float(v)
+    except OverflowError:
+        raise ValueError(f"{what} must be a finite number (got {_short(v)}, beyond the float range)") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number (got {value})")
+    return value
 
 
 class Axis(BaseModel):
@@ -70,7 +92,22 @@ class Axis(BaseModel):
                 raise ValueError(f"needs stop > start when num > 1 (got start={self.start}, stop={self.stop})")
             if self.num == 1 and self.stop != self.start:
                 raise ValueError("with num = 1, start and stop must be equal")
+            if self.num > 1 and not math.isfinite(self.stop - self.start):
+                # linspace would step by inf and make NaN and inf coordinates
+                raise ValueError(f"the range from {self.start} to {self.stop} is wider than a float can hold "
+                                 f"(stop - start overflows); use a narrower range")
+            if self.num > 1 and self.num <= MAX_AXIS_NUM and not np.all(np.diff(self._linspace_ends()) > 0):
+                raise ValueError(f"`num`: {self.num} values between {self.start} and {self.stop} are closer than "
+                                 f"float resolution (they would not be strictly increasing)")
         return self
+
+    def _linspace_ends(self) -> np.ndarray:
+        """The first and last three values of the range (enough to see steps below float resolution)."""
+        step = (self.stop - self.start) / (self.num - 1)
+        idx = np.unique(np.r_[0:min(3, self.num), max(self.num - 3, 0):self.num])
+        vals = self.start + idx * step
+        vals[idx == self.num - 1] = self.stop
+        return vals
 
     @classmethod
     def parse(cls, raw: Any) -> Axis:
@@ -83,8 +120,8 @@ class Axis(BaseModel):
         if isinstance(raw, list | tuple):
             for v in raw:
                 if isinstance(v, bool) or not isinstance(v, int | float):
-                    raise ValueError(f"must be a list of numbers (got element {v!r})")
-            return cls(values=tuple(float(v) for v in raw))
+                    raise ValueError(f"must be a list of numbers (got element {_short(v)})")
+            return cls(values=tuple(_to_float(v, "an element") for v in raw))
         if isinstance(raw, dict):
             keys = set(raw)
             if keys != {"start", "stop", "num"}:
@@ -93,10 +130,11 @@ class Axis(BaseModel):
                 raise ValueError(f"a range needs exactly start, stop, num ({what})")
             for k in ("start", "stop"):
                 if isinstance(raw[k], bool) or not isinstance(raw[k], int | float):
-                    raise ValueError(f"`{k}` must be a number (got {raw[k]!r})")
+                    raise ValueError(f"`{k}` must be a number (got {_short(raw[k])})")
             if isinstance(raw["num"], bool) or not isinstance(raw["num"], int):
-                raise ValueError(f"`num` must be an integer (got {raw['num']!r})")
-            return cls(start=float(raw["start"]), stop=float(raw["stop"]), num=int(raw["num"]))
+                raise ValueError(f"`num` must be an integer (got {_short(raw['num'])})")
+            return cls(start=_to_float(raw["start"], "`start`"), stop=_to_float(raw["stop"], "`stop`"),
+                       num=int(raw["num"]))
         raise ValueError(f"must be a list of numbers or {{start, stop, num}} (got {raw!r})")
 
     @property
@@ -106,7 +144,12 @@ class Axis(BaseModel):
         return np.linspace(self.start, self.stop, self.num)
 
     def __len__(self) -> int:
-        return len(self.values) if self.values is not None else self.num
+        return self.size
+
+    @property
+    def size(self) -> int:
+        """The number of values (a Python int: a size check never overflows an index)."""
+        return len(self.values) if self.values is not None else int(self.num)
 
     @property
     def minimum(self) -> float:
@@ -227,14 +270,17 @@ class CampaignSpec(BaseModel):
     run: RunSpec = RunSpec()
 
     @model_validator(mode="after")
-    def _chunking(self) -> CampaignSpec:
-        n_c1 = len(self.grid.c1)
+    def _chunking(self, info) -> CampaignSpec:
+        limit = min(self.run.max_points, (info.context or {}).get("max_points") or self.run.max_points)
+        if estimate_size(self).points > limit:
+            return self  # too large: the size check (check_size, or the service's 413) says so, not the chunking
+        n_c1 = self.grid.c1.size
         if self.run.c1_per_unit > n_c1:
             raise ValueError(f"`run.c1_per_unit`: a unit of {self.run.c1_per_unit} c1 values cannot chunk a c1 axis "
                              f"of {n_c1} values (allowed: 1 to {n_c1})")
-        chunk_bytes = self.run.c1_per_unit * len(self.grid.omega) * 8
+        chunk_bytes = self.run.c1_per_unit * self.grid.omega.size * 8
         if chunk_bytes > 2**31 - 1:
-            raise ValueError(f"`run.c1_per_unit`: a chunk of {self.run.c1_per_unit} x {len(self.grid.omega)} "
+            raise ValueError(f"`run.c1_per_unit`: a chunk of {self.run.c1_per_unit} x {self.grid.omega.size} "
                              f"float64 is {chunk_bytes} bytes, over the 2 GiB a zarr chunk can hold")
         return self
 
@@ -250,7 +296,7 @@ class CampaignSpec(BaseModel):
     def shape(self) -> tuple[int, ...]:
         """Sizes in atlas dimension order, from the axis lengths (no array is built: a size check comes first)."""
         g = self.grid
-        return len(g.branch), len(g.gamma), len(g.h), len(g.c1), len(g.omega)
+        return len(g.branch), g.gamma.size, g.h.size, g.c1.size, g.omega.size
 
     def to_json_dict(self) -> dict[str, Any]:
         d = self.model_dump(mode="json")
@@ -322,7 +368,7 @@ def _format_error(exc: ValidationError) -> str:
     shown = err.get("input")
     got = ""
     if err["type"] not in ("missing", "extra_forbidden") and not isinstance(shown, dict) and "(got" not in what:
-        got = f" (got {shown!r})"
+        got = f" (got {_short(shown)})"
     more = f"; and {len(exc.errors()) - 1} more problem(s)" if len(exc.errors()) > 1 else ""
     if not field:
         return f"spec: {what}{got}{more}"
@@ -332,14 +378,17 @@ def _format_error(exc: ValidationError) -> str:
     return f"spec: `{field}` {what}{got}{more}"
 
 
-def parse_spec(data: Any) -> CampaignSpec:
-    """A validated spec from a dict (as read from TOML/JSON) or a spec model."""
+def parse_spec(data: Any, *, max_points: int | None = None) -> CampaignSpec:
+    """A validated spec from a dict (as read from TOML/JSON) or a spec model.
+
+    ``max_points``: a limit of the caller's (the service's) below ``run.max_points``: a grid over it is
+    left to the caller's size check rather than blamed on its chunking."""
     if isinstance(data, CampaignSpec):
         return data
     if not isinstance(data, dict):
         raise SpecError(f"spec: must be a table of [lattice], [grid], [solver], [run] (got {type(data).__name__})")
     try:
-        return CampaignSpec.model_validate(data)
+        return CampaignSpec.model_validate(data, context={"max_points": max_points})
     except ValidationError as exc:
         raise SpecError(_format_error(exc)) from None
 
@@ -351,15 +400,60 @@ def load_spec(path: str | Path) -> CampaignSpec:
         text = path.read_text()
     except OSError as exc:
         raise SpecError(f"spec: cannot read {str(path)!r}: {exc.strerror}") from None
+    return parse_spec(loads_spec_text(text, "json" if path.suffix.lower() == ".json" else "toml", path.name))
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(f"the key {_short(key)} appears twice in one table")
+        out[key] = value
+    return out
+
+
+def nesting_depth(data: Any) -> int:
+    """How deep tables and lists nest in ``data`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(data, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list | tuple):
+            deepest = max(deepest, depth)
+            if depth <= MAX_SPEC_DEPTH:  # deeper is refused anyway: stop walking
+                stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
+def loads_spec_text(text: str, kind: str, name: str = "the spec") -> Any:
+    """Parse the text of a spec (``kind``: ``"json"`` or ``"toml"``) into plain data, one way for every reader.
+
+    JSON is read as strictly as TOML: a key repeated in one object is refused (TOML refuses it by its
+    grammar); ``NaN``/``Infinity`` (like TOML's ``nan``/``inf``) pass here and are refused by the field that
+    holds them (finite values only, see :class:`Axis`); integers of more digits than Python converts, and bodies
+    nested deeper than a spec can be (:data:`MAX_SPEC_DEPTH`), are refused with one line, never a traceback.
+    Raises :class:`sweep.errors.SpecError`.
+    """
+    label = "JSON" if kind == "json" else "TOML"
     try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
+        if kind == "json":
+            data = json.loads(text, object_pairs_hook=_no_duplicates)
         else:
             data = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise SpecError(f"spec: {path.name} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: "
-                        f"{str(exc).splitlines()[0]}") from None
-    return parse_spec(data)
+    except RecursionError:
+        raise SpecError(f"spec: {name} is not a valid spec: it nests tables or lists deeper than "
+                        f"{MAX_SPEC_DEPTH} levels") from None
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, ValueError) as exc:
+        # ValueError: a repeated key, or an integer over Python's digit limit for conversion
+        raise SpecError(f"spec: {name} is not valid {label}: {str(exc).splitlines()[0][:300]}") from None
+    depth = nesting_depth(data)
+    if depth > MAX_SPEC_DEPTH:
+        raise SpecError(f"spec: {name} is not a valid spec: it nests tables or lists deeper than {MAX_SPEC_DEPTH} "
+                        f"levels")
+    return data
 
 
 def canonical_json(spec: CampaignSpec, *, atlas_only: bool = False) -> str:

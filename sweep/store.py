@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import json
 import os
 import socket
@@ -52,7 +53,8 @@ from workers import status as st
 __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
            "template_dataset", "create_or_open", "create_template", "read_attrs", "read_spec", "check_spec",
            "scan", "write_unit", "write_failed", "uncommit", "remove_partials", "verify", "mark_updated",
-           "provenance", "read_progress", "write_progress", "store_path"]
+           "provenance", "read_progress", "write_progress", "store_path",
+           "TRANSIENT_ERRNOS", "is_transient", "retry_transient"]
 
 LOCK_NAME = ".sweep-lock.json"
 PROGRESS_NAME = ".sweep-progress.json"
@@ -268,7 +270,14 @@ def create_or_open(spec: CampaignSpec, path, plan: Plan | None = None) -> bool:
 
 
 def mark_updated(path) -> None:
-    """Set the ``updated`` attribute (driver only, under the lock) and re-consolidate the metadata."""
+    """Set the ``updated`` attribute (driver only, under the lock) and re-consolidate the metadata.
+
+    A transient error (:func:`is_transient`) is retried: the units are committed by then, and a full file
+    descriptor table for a moment is no reason to fail the campaign that wrote them."""
+    retry_transient(_mark_updated, path)
+
+
+def _mark_updated(path) -> None:
     import zarr
 
     store = location(path).zarr_store()
@@ -281,7 +290,45 @@ def mark_updated(path) -> None:
         ctx.__exit__(None, None, None)
 
 
+# ---------------------------------------------------------------- transient errors
+# errors of the moment, not of the store: out of file descriptors (EMFILE, ENFILE), of memory or buffers,
+# an interrupted or timed-out call; retried, never a reason to fail a campaign or to leave its lock behind
+TRANSIENT_ERRNOS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOBUFS, errno.EAGAIN, errno.EINTR,
+                              errno.EBUSY, errno.ETIMEDOUT})
+
+
+def is_transient(exc: BaseException | None) -> bool:
+    """True for an error that may pass if the same call is made again (see :data:`TRANSIENT_ERRNOS`)."""
+    seen = 0
+    while exc is not None and seen < 10:  # also a transient OSError wrapped by zarr, fsspec or sqlite3
+        if isinstance(exc, OSError) and exc.errno in TRANSIENT_ERRNOS:
+            return True
+        if type(exc).__name__ == "OperationalError" and "unable to open database file" in str(exc):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+def retry_transient(fn, *args, seconds: float = 60.0, first_delay: float = 0.05, **kwargs):
+    """``fn(*args, **kwargs)``, called again with growing delays while it raises a transient error, for at most
+    ``seconds``; any other error, or a transient one after that, is raised."""
+    deadline, delay = time.monotonic() + seconds, first_delay
+    while True:
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:
+            if not is_transient(exc) or time.monotonic() + delay > deadline:
+                raise
+        time.sleep(delay)
+        delay = min(delay * 2, 2.0)
+
+
 # ---------------------------------------------------------------- the lock
+# run ids of the locks this process holds: a lock naming this process with another run id is left by a run
+# of this process that has ended (a long-running service runs many), so it is stale though its pid lives
+_HELD_RUN_IDS: set[str] = set()
+
+
 def _process_start(pid: int) -> float | None:
     import psutil
 
@@ -347,6 +394,15 @@ class StoreLock:
 
     def acquire(self) -> StoreLock:
         self.loc.mkdir()
+        _HELD_RUN_IDS.add(self.run_id)  # before the file exists: a concurrent check in this process sees it held
+        try:
+            return self._acquire()
+        except BaseException:
+            if not self.held:
+                _HELD_RUN_IDS.discard(self.run_id)
+            raise
+
+    def _acquire(self) -> StoreLock:
         for _ in range(3):
             try:
                 created = self._create()
@@ -375,11 +431,17 @@ class StoreLock:
         raise StoreError(f"could not lock {self.loc.url!r}: another process keeps taking the lock")
 
     def release(self) -> None:
+        """Remove the lock if it is still this run's. A transient error (say, no file descriptor left) is
+        retried for up to a minute; should it persist, the lock is still known stale to this process
+        (:data:`_HELD_RUN_IDS`) and to any other once this process ends."""
         if self.held:
-            info = read_lock(self.loc)
-            if info.get("run_id") == self.run_id:
-                self.loc.delete(LOCK_NAME)
-            self.held = False
+            try:
+                info = retry_transient(_read_lock_strict, self.loc)
+                if info.get("run_id") == self.run_id:
+                    retry_transient(self.loc.delete, LOCK_NAME)
+            finally:
+                self.held = False
+                _HELD_RUN_IDS.discard(self.run_id)
 
     def __enter__(self) -> StoreLock:
         return self.acquire()
@@ -390,10 +452,18 @@ class StoreLock:
 
 def read_lock(path) -> dict[str, Any]:
     try:
+        return _read_lock_strict(path)
+    except OSError:
+        return {"corrupt": True}
+
+
+def _read_lock_strict(path) -> dict[str, Any]:
+    """The lock's content ({} if there is none, ``corrupt`` if unreadable); an OSError of reading is raised."""
+    try:
         return json.loads(location(path).read_text(LOCK_NAME) or "{}")
     except FileNotFoundError:
         return {}
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+    except (json.JSONDecodeError, UnicodeDecodeError):
         return {"corrupt": True}
 
 
@@ -412,6 +482,8 @@ def stale_reason(info: dict[str, Any]) -> str | None:
         return f"process {info['pid']} that took it at {info.get('since')} no longer exists"
     if info.get("process_start") is not None and abs(started - float(info["process_start"])) > 1.0:
         return f"process {info['pid']} that took it at {info.get('since')} is gone (the pid was reused)"
+    if int(info["pid"]) == os.getpid() and info.get("run_id") not in _HELD_RUN_IDS:
+        return f"this process took it at {info.get('since')} for a run that has ended"
     return None
 
 

@@ -8,6 +8,7 @@ a request in the database and wake the dispatcher (:mod:`sweep.service.dispatche
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import functools
 import gc
@@ -20,8 +21,7 @@ import re
 import secrets
 import shutil
 import time
-import tomllib
-from collections import Counter
+from collections import Counter, OrderedDict
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -32,6 +32,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.security import HTTPBearer
 from pydantic import ValidationError
+from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from sweep.errors import SpecError
@@ -40,7 +41,7 @@ from sweep.service.auth import AuthError, User, authenticate
 from sweep.service.config import ServiceConfig
 from sweep.service.db import ACTIVE, TERMINAL, Database
 from sweep.service.dispatcher import Dispatcher, fair_order
-from sweep.spec import CampaignSpec, canonical_json, estimate_size, parse_spec, spec_hash
+from sweep.spec import CampaignSpec, canonical_json, estimate_size, loads_spec_text, parse_spec, spec_hash
 
 __all__ = ["create_app", "ProblemError", "API_PREFIX"]
 
@@ -83,13 +84,13 @@ def _loc_name(loc: tuple) -> str:
     return out
 
 
-def spec_errors(data: Any) -> list[dict[str, str]]:
+def spec_errors(data: Any, max_points: int | None = None) -> list[dict[str, str]]:
     """Every problem of a spec body, each naming its field (``grid.omega.num``, ``lattice.cells``, ...)."""
     if not isinstance(data, dict):
         return [{"field": "body", "message": f"must be a table of [lattice], [grid], [solver], [run] "
                                              f"(got {type(data).__name__})"}]
     try:
-        CampaignSpec.model_validate(data)
+        CampaignSpec.model_validate(data, context={"max_points": max_points})
     except ValidationError as exc:
         out = []
         for err in exc.errors():
@@ -112,19 +113,17 @@ def _parse_body(body: bytes, content_type: str) -> Any:
     except UnicodeDecodeError:
         raise ProblemError(422, "Invalid campaign spec", "the body is not UTF-8 text", kind="spec-invalid",
                            errors=[{"field": "body", "message": "is not UTF-8 text"}]) from None
-    if kind in TOML_TYPES:
+    fmt = "toml" if kind in TOML_TYPES else "json" if kind in ("application/json", "") or kind.endswith("+json") \
+        else None
+    if fmt is not None:
+        # one parser for the CLI and the service: duplicate keys, over-long integers and deep nesting are
+        # refused with one line (never a 500)
         try:
-            return tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            msg = str(exc).splitlines()[0]
-            raise ProblemError(422, "Invalid campaign spec", f"the body is not valid TOML: {msg}", kind="spec-invalid",
-                               errors=[{"field": "body", "message": f"is not valid TOML: {msg}"}]) from None
-    if kind in ("application/json", "") or kind.endswith("+json"):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ProblemError(422, "Invalid campaign spec", f"the body is not valid JSON: {exc}", kind="spec-invalid",
-                               errors=[{"field": "body", "message": f"is not valid JSON: {exc}"}]) from None
+            return loads_spec_text(text, fmt, "the body")
+        except SpecError as exc:
+            msg = str(exc).removeprefix("spec: the body ")
+            raise ProblemError(422, "Invalid campaign spec", f"the body {msg}", kind="spec-invalid",
+                               errors=[{"field": "body", "message": msg}]) from None
     raise ProblemError(415, "Unsupported media type",
                        f"send the spec as application/json or application/toml (got {kind!r})")
 
@@ -156,6 +155,42 @@ def campaign_model(row: dict[str, Any]) -> m.Campaign:
                       cancel_requested=bool(row["cancel_requested"]),
                       resubmit_requested=bool(row["resubmit_requested"]), runs=row["runs"], message=row["message"],
                       progress=progress, seq=row["last_seq"], links=links)
+
+
+AUTH_RECHECK_SECONDS = 1.0  # a long poll or an event stream checks its token again at least this often
+
+
+class BoundedCache:
+    """Serialized responses by key, each valid for one version, at most ``max_bytes`` in all (LRU).
+
+    ``get(key, version)`` is a hit only for the version that was put; an entry larger than a quarter of
+    the bound is not kept (it would push everything else out)."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes, self.size = max_bytes, 0
+        self._items: OrderedDict[Any, tuple[Any, bytes]] = OrderedDict()
+
+    def get(self, key: Any, version: Any) -> bytes | None:
+        hit = self._items.get(key)
+        if hit is None or hit[0] != version:
+            return None
+        self._items.move_to_end(key)
+        return hit[1]
+
+    def put(self, key: Any, version: Any, body: bytes) -> None:
+        old = self._items.pop(key, None)
+        if old is not None:
+            self.size -= len(old[1])
+        if len(body) > self.max_bytes // 4:
+            return
+        self._items[key] = (version, body)
+        self.size += len(body)
+        while self.size > self.max_bytes:
+            _, (_, dropped) = self._items.popitem(last=False)
+            self.size -= len(dropped)
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 class _PollFastPath:
@@ -228,7 +263,14 @@ def _preload() -> None:
 
 def create_app(config: ServiceConfig) -> FastAPI:
     db_holder: dict[str, Any] = {}
-    json_cache: dict[str, tuple[tuple, bytes]] = {}
+    json_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized campaigns
+    summary_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized summary rows, per atlas version
+    summary_flights: dict[tuple, asyncio.Future] = {}
+    # the summaries run in a thread of their own: never in the default pool that the dispatcher's store
+    # and database work uses (six summaries there held another user's first unit back by minutes)
+    summary_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-summary")
+    streams: Counter[str] = Counter()  # user -> their open event streams
+    stream_max_seconds = float(os.environ.get("SWEEP_SERVE_STREAM_MAX_SECONDS", config.stream_max_seconds))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -248,6 +290,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
             yield
         finally:
             await dispatcher.stop()
+            summary_pool.shutdown(wait=False, cancel_futures=True)
             db.close()
 
     app = FastAPI(title="sweep service", version="1", lifespan=lifespan,
@@ -322,16 +365,27 @@ def create_app(config: ServiceConfig) -> FastAPI:
             response.headers["Idempotent-Replayed"] = "true"
             return campaign_model(replay)
         try:
-            spec = parse_spec(data)
+            spec = parse_spec(data, max_points=config.max_points)
         except SpecError as exc:
             raise ProblemError(422, "Invalid campaign spec", str(exc), kind="spec-invalid",
-                               errors=spec_errors(data) or [{"field": "body", "message": str(exc)}]) from None
+                               errors=spec_errors(data, config.max_points) or [{"field": "body", "message": str(exc)}]
+                               ) from None
         est = estimate_size(spec)
         limit = min(config.max_points, spec.run.max_points)
         if est.points > limit:
             raise ProblemError(413, "Campaign too large", f"the grid has {est.points:,} points; the limit is {limit:,} "
                                f"({'`run.max_points`' if limit == spec.run.max_points else 'the server'})",
                                kind="too-many-points", errors=[{"field": "grid", "message": f"{est}"}])
+        # units and chunk files cost the planner, the template and every read-out of the atlas, whatever the
+        # points: a grid of one point per unit is refused by its units
+        from workers.states import VARIABLES
+
+        files = est.units * len(VARIABLES)
+        if est.units > config.max_units or files > config.max_chunk_files:
+            raise ProblemError(413, "Campaign too large", f"the grid has {est.units:,} units ({files:,} chunk files); "
+                               f"the server allows {config.max_units:,} units and {config.max_chunk_files:,} chunk "
+                               f"files (raise `run.c1_per_unit` or use a coarser grid)", kind="too-many-units",
+                               errors=[{"field": "run.c1_per_unit", "message": f"{est}"}])
         if spec.lattice.cells > config.max_cells:
             raise ProblemError(413, "Campaign too large", f"`lattice.cells` is {spec.lattice.cells}; the server allows "
                                f"at most {config.max_cells}", kind="too-many-cells",
@@ -343,12 +397,14 @@ def create_app(config: ServiceConfig) -> FastAPI:
         # from the idempotency check above to the insert there is no await: one step of the event loop, so
         # concurrent submissions cannot interleave (and the transaction guards against other processes)
         with db().transaction() as c:
-            other = c.execute(f"SELECT id, owner FROM campaigns WHERE spec_hash = ? AND state IN {ACTIVE}",
-                              (h,)).fetchone()
+            # a duplicate is refused only among the user's own campaigns (whose ids they may see); another
+            # user's identical spec gets a campaign of its own that waits for the one writer of the atlas and
+            # then completes from it, computing only what is still missing (docs/service.md, "One atlas per spec")
+            other = c.execute(f"SELECT id FROM campaigns WHERE spec_hash = ? AND owner = ? AND state IN {ACTIVE}",
+                              (h, user.name)).fetchone()
             if other is not None:
-                raise ProblemError(409, "Duplicate campaign", f"campaign {other['id']} is already computing this "
-                                   f"spec (atlas {h[:12]}); one spec has one writer", kind="duplicate",
-                                   campaign_id=other["id"])
+                raise ProblemError(409, "Duplicate campaign", f"your campaign {other['id']} is already computing this "
+                                   f"spec (atlas {h[:12]})", kind="duplicate", campaign_id=other["id"])
             queued = c.execute("SELECT COUNT(*) FROM campaigns WHERE owner = ? AND state = 'queued'",
                                (user.name,)).fetchone()[0]
             if queued >= config.user_max_queued:
@@ -414,11 +470,22 @@ def create_app(config: ServiceConfig) -> FastAPI:
                           (*params, limit + 1))
         more = len(rows) > limit
         rows = rows[:limit]
-        return m.CampaignPage(items=[campaign_model(r) for r in rows],
-                              next_cursor=str(rows[-1]["number"]) if more else None)
+        # a page stops at about `page_max_bytes` (at least one campaign): sixty big specs are several pages,
+        # not 13 MB built on the event loop
+        items, size = [], 0
+        for i, r in enumerate(rows):
+            body = _campaign_json(r)
+            if items and size + len(body) > config.page_max_bytes:
+                more, rows = True, rows[:i]
+                break
+            items.append(body)
+            size += len(body) + 1
+        cursor = json.dumps(str(rows[-1]["number"]) if more else None).encode()
+        return Response(b'{"items":[' + b",".join(items) + b'],"next_cursor":' + cursor + b"}",
+                        media_type="application/json")
 
     @router.get("/campaigns/{cid}", response_model=m.Campaign, responses=_responses(404))
-    async def get_campaign(cid: str, user: UserDep,
+    async def get_campaign(cid: str, request: Request, user: UserDep,
                            wait: Annotated[float, Query(ge=0, le=60, description="long poll: seconds to wait "
                                                         "for an event after `after_seq`")] = 0,
                            after_seq: Annotated[int | None, Query(ge=0, le=2**62)] = None) -> m.Campaign:
@@ -428,20 +495,20 @@ def create_app(config: ServiceConfig) -> FastAPI:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            await dispatcher().wait_change(remaining)
+            # in slices of a second: a token revoked meanwhile (by `sweep serve token revoke`, another process)
+            # ends the wait with a 401, not with the data
+            await dispatcher().wait_change(min(remaining, AUTH_RECHECK_SECONDS))
+            current_user(request)
             row = visible(cid, user)
         return Response(_campaign_json(row), media_type="application/json")
 
     def _campaign_json(row: dict[str, Any]) -> bytes:
         """The serialized campaign, cached until the row changes (polling clients cost one row read)."""
         key = (row["updated"], row["last_seq"])
-        hit = json_cache.get(row["id"])
-        if hit is not None and hit[0] == key:
-            return hit[1]
-        body = campaign_model(row).model_dump_json().encode()
-        if len(json_cache) > 10_000:
-            json_cache.clear()
-        json_cache[row["id"]] = (key, body)
+        body = json_cache.get(row["id"], key)
+        if body is None:
+            body = campaign_model(row).model_dump_json().encode()
+            json_cache.put(row["id"], key, body)
         return body
 
     # ---- requests: priority, cancel, resubmit, delete
@@ -475,11 +542,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
             if row["state"] not in TERMINAL or row["resubmit_requested"]:
                 raise ProblemError(409, "Conflict", f"campaign {cid} is {row['state']}; only a finished campaign "
                                    f"(succeeded, failed, cancelled) can be resubmitted", kind="not-finished")
-            other = c.execute(f"SELECT id FROM campaigns WHERE spec_hash = ? AND id != ? AND state IN {ACTIVE}",
-                              (row["spec_hash"], cid)).fetchone()
+            other = c.execute(f"SELECT id FROM campaigns WHERE spec_hash = ? AND id != ? AND owner = ? "
+                              f"AND state IN {ACTIVE}", (row["spec_hash"], cid, row["owner"])).fetchone()
             if other is not None:
-                raise ProblemError(409, "Duplicate campaign", f"campaign {other['id']} is already computing this spec",
-                                   kind="duplicate", campaign_id=other["id"])
+                raise ProblemError(409, "Duplicate campaign", f"campaign {other['id']} of the same owner is already "
+                                   f"computing this spec", kind="duplicate", campaign_id=other["id"])
             queued = c.execute("SELECT COUNT(*) FROM campaigns WHERE owner = ? AND state = 'queued'",
                                (row["owner"],)).fetchone()[0]
             if queued >= config.user_max_queued:
@@ -501,7 +568,17 @@ def create_app(config: ServiceConfig) -> FastAPI:
                                kind="not-finished")
         db().delete_campaign(cid)
         if purge_atlas and db().one("SELECT 1 AS x FROM campaigns WHERE spec_hash = ?", (row["spec_hash"],)) is None:
-            await asyncio.to_thread(shutil.rmtree, row["store"], True)
+            # from the check to the rename there is no await: a submission of the same spec (on this loop)
+            # comes either before the check (and keeps the atlas) or after the rename (and makes a new
+            # one); only the renamed directory is deleted, in a thread, under nobody's feet
+            store = Path(row["store"])
+            trash = store.with_name(f".{store.name}.deleted-{secrets.token_hex(4)}")
+            try:
+                os.rename(store, trash)
+            except FileNotFoundError:
+                trash = None
+            if trash is not None:
+                await asyncio.to_thread(shutil.rmtree, trash, True)
         log.info("campaign %s deleted by %s", cid, user.name)
         return Response(status_code=204)
 
@@ -518,8 +595,26 @@ def create_app(config: ServiceConfig) -> FastAPI:
         if "text/event-stream" in request.headers.get("accept", ""):
             start = int(last_event_id) if last_event_id and last_event_id.isdigit() and len(last_event_id) < 19 \
                 else after
-            return StreamingResponse(_stream(cid, user, start, request), media_type="text/event-stream",
-                                     headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+            open_now = streams[user.name]
+            if open_now >= config.user_max_streams:
+                raise ProblemError(429, "Too many event streams", f"{user.name} has {open_now} open event streams; "
+                                   f"the cap is {config.user_max_streams} (close one, or poll "
+                                   f"`GET {API_PREFIX}/campaigns/{{id}}?wait=`)", kind="cap",
+                                   headers={"Retry-After": str(config.retry_after)})
+            streams[user.name] += 1
+            released = False
+
+            def release() -> None:  # once, from the stream's end or the response's (whichever runs)
+                nonlocal released
+                if not released:
+                    released = True
+                    streams[user.name] -= 1
+                    if streams[user.name] <= 0:
+                        del streams[user.name]
+
+            return StreamingResponse(_stream(cid, user, start, request, release), media_type="text/event-stream",
+                                     headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+                                     background=BackgroundTask(release))
         evs = db().events(cid, after, limit)
         last = evs[-1]["seq"] if evs else after
         finished = row["state"] in TERMINAL and not row["resubmit_requested"] and last >= row["last_seq"]
@@ -527,9 +622,29 @@ def create_app(config: ServiceConfig) -> FastAPI:
                                                             data=e["data"]) for e in evs],
                            last_seq=last, finished=finished)
 
-    async def _stream(cid: str, user: User, last: int, request: Request):
+    async def _stream(cid: str, user: User, last: int, request: Request, release):
+        try:
+            async for chunk in _stream_events(cid, user, last, request):
+                yield chunk
+        finally:
+            release()
+
+    async def _stream_events(cid: str, user: User, last: int, request: Request):
+        """The events of a campaign as they come. The stream ends: at the campaign's end (``event: end``),
+        when its token is revoked or expires (checked every second), or after ``stream_max_seconds`` (a
+        client reconnects with ``Last-Event-ID`` and misses nothing): a stream never outlives its token,
+        and one on a campaign that stays queued is bounded too."""
         yield "retry: 2000\n\n"
+        closes = time.monotonic() + stream_max_seconds
+        quiet_since = time.monotonic()
         while True:
+            try:
+                current_user(request)
+            except ProblemError:
+                yield "event: error\ndata: {\"status\": 401, \"detail\": \"the token was revoked or expired\"}\n\n"
+                return
+            if time.monotonic() > closes:
+                return
             evs = db().events(cid, last, 500)
             for e in evs:
                 payload = json.dumps({"seq": e["seq"], "time": e["time"], "type": e["type"], "data": e["data"]})
@@ -544,9 +659,12 @@ def create_app(config: ServiceConfig) -> FastAPI:
             if await request.is_disconnected():
                 return
             before = row["last_seq"]
-            await dispatcher().wait_change(15)
+            await dispatcher().wait_change(min(AUTH_RECHECK_SECONDS, max(closes - time.monotonic(), 0.01)))
             row = db().campaign(cid)
-            if row is not None and row["last_seq"] == before:
+            if row is not None and row["last_seq"] != before:
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since > 15:
+                quiet_since = time.monotonic()
                 yield ": keep-alive\n\n"
 
     # ---- results
@@ -555,15 +673,30 @@ def create_app(config: ServiceConfig) -> FastAPI:
                       tol: Annotated[float | None, Query(gt=0, lt=1, description="stability tolerance on max Re lambda "
                                                   "(default 1e-8, as `sweep show`)")] = None) -> m.Summary:
         from sweep.queries import STABILITY_TOL
-        from sweep.service.engine import summary_rows
 
         row = visible(cid, user)
         store = Path(row["store"])
         if not (store / "zarr.json").exists():
             raise ProblemError(409, "No atlas yet", f"campaign {cid} has not created its atlas yet", kind="no-atlas")
         tol = STABILITY_TOL if tol is None else tol
-        rows = await asyncio.to_thread(summary_rows, store, tol)
-        return m.Summary(campaign_id=cid, tol=tol, rows=rows)
+        # the atlas changes only when a unit commits, and every commit is an event of a campaign of its
+        # spec: the sum of their event numbers is the atlas version (one computation per version, shared
+        # by every caller and every campaign of the spec)
+        version = tuple(db().one("SELECT COUNT(*) AS n, SUM(last_seq) AS seq FROM campaigns WHERE spec_hash = ?",
+                                 (row["spec_hash"],)).values())
+        key = (row["store"], tol)
+        body = summary_cache.get(key, version)
+        if body is None:
+            flight = summary_flights.get((key, version))
+            if flight is None:
+                loop = asyncio.get_running_loop()
+                flight = loop.run_in_executor(summary_pool, _summary_json, store, tol, version)
+                summary_flights[(key, version)] = flight
+                flight.add_done_callback(lambda _: summary_flights.pop((key, version), None))
+            body = await asyncio.shield(flight)
+            summary_cache.put(key, version, body)
+        head = json.dumps({"campaign_id": cid, "tol": tol})[:-1].encode()
+        return Response(head + b', "rows": ' + body + b"}", media_type="application/json")
 
     @router.get("/campaigns/{cid}/atlas", response_model=m.AtlasInfo, responses=_responses(404))
     async def atlas(cid: str, user: UserDep) -> m.AtlasInfo:
@@ -596,7 +729,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         order = fair_order(queued, Counter(r["owner"] for r in running))
         caps = m.Caps(max_running=config.max_running, user_max_queued=config.user_max_queued,
                       user_max_running=config.user_max_running, max_points=config.max_points,
-                      max_cells=config.max_cells, max_body_bytes=config.max_body_bytes)
+                      max_cells=config.max_cells, max_body_bytes=config.max_body_bytes, max_units=config.max_units,
+                      max_chunk_files=config.max_chunk_files, user_max_streams=config.user_max_streams)
         return m.Queue(running=[entry(r) for r in running], queued=[entry(r, i) for i, r in enumerate(order)],
                        caps=caps, scheduler_connected=dispatcher().connected)
 
@@ -632,6 +766,16 @@ def create_app(config: ServiceConfig) -> FastAPI:
     app.add_middleware(_PollFastPath, lookup=poll_lookup)
     app.openapi = lambda: _openapi(app)
     return app
+
+
+def _summary_json(store: Path, tol: float, version: tuple) -> bytes:
+    from sweep.service.engine import summary_rows
+
+    t0 = time.perf_counter()
+    body = json.dumps(summary_rows(store, tol), allow_nan=False).encode()
+    log.info("summary of atlas %s (version %s, tol %g) computed in %.3f s", store.name[:12], version, tol,
+             time.perf_counter() - t0)
+    return body
 
 
 @functools.cache

@@ -33,6 +33,13 @@ class ServiceConfig:
     retry_after: int = 30  # seconds, in the Retry-After of a 429
     heartbeat: float = 2.0  # seconds between scheduler heartbeats
     worker_nice: int = 10  # niceness of the embedded cluster's workers (they share the cores with the API)
+    # per-request and per-user bounds of the API (docs/service.md, "Limits")
+    max_units: int = 100_000  # units of one campaign (each unit is one task and one chunk file per variable)
+    max_chunk_files: int = 1_000_000  # chunk files of one campaign's atlas (units x variables)
+    user_max_streams: int = 8  # open event streams (SSE) per user
+    stream_max_seconds: float = 1800.0  # an event stream is closed after this long (the client reconnects)
+    page_max_bytes: int = 1_000_000  # a page of `GET /campaigns` (and of events) stops at about this size
+    cache_max_bytes: int = 32_000_000  # the serialized campaigns and summaries kept in memory
 
     @property
     def db_path(self) -> Path:

@@ -6,7 +6,9 @@ second:
 
 1. settles the runs that ended: all units committed -> ``succeeded`` (failed points do not fail a
    campaign); stopped by a cancel -> ``cancelled``; the scheduler was lost or the service is stopping ->
-   back to ``queued`` (never ``failed``); an error of the store itself -> ``failed`` with its message;
+   back to ``queued`` (never ``failed``); a transient error (no file descriptor left, ...) -> back to
+   ``queued``, retried after a growing delay; any other error -> ``succeeded`` if the atlas has every
+   unit committed all the same, else ``failed`` with its message;
 2. applies the requests: cancel of a queued campaign -> ``cancelled``, of a running one -> ``cancelling``
    (the run stops submitting and lets its units in flight finish, within the cancel timeout);
    resubmit of a terminal one -> ``queued`` (its run computes only what the atlas is missing);
@@ -32,9 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sweep import store as st_store
 from sweep.service.config import ServiceConfig
 from sweep.service.db import TERMINAL, Database
-from sweep.service.engine import RunOutcome, drive
+from sweep.service.engine import RunOutcome, atlas_counts, drive, read_counts
 from sweep.spec import parse_spec
 
 __all__ = ["Dispatcher", "fair_order"]
@@ -77,12 +80,16 @@ class Run:
 
 
 class Dispatcher:
+    TRANSIENT_RETRIES = 8  # runs in a row that may end in a transient error before the campaign fails
+
     def __init__(self, config: ServiceConfig, db: Database):
         self.config = config
         self.db = db
         self.client = None
         self.cluster = None
         self.runs: dict[str, Run] = {}
+        self.transient: dict[str, int] = {}  # campaign -> runs in a row that ended in a transient error
+        self.not_before: dict[str, float] = {}  # campaign -> when it may start again (after a transient error)
         self.closing = False
         self._wake = asyncio.Event()
         self._waiters: set[asyncio.Future] = set()
@@ -119,9 +126,54 @@ class Dispatcher:
 
     # ---------------------------------------------------------------- life cycle
     async def start(self) -> None:
+        await asyncio.to_thread(self.replay_units)
         self.recover()
         self._tasks = [asyncio.create_task(self._keep_client(), name="sweep-client"),
                        asyncio.create_task(self._loop(), name="sweep-dispatcher")]
+
+    def replay_units(self) -> None:
+        """After a restart: a ``unit`` event for every unit the atlas has committed and the events lack.
+
+        A worker commits a unit to the atlas before the service records its event; a service killed
+        between the two (kill -9, a power cut) leaves units without events (the atlas is the truth: the
+        counters are read from it). The replayed events carry ``"replayed": true``."""
+        from sweep.plan import DONE, FAILED, make_plan
+
+        rows = self.db.query("SELECT id, spec_json, store, units_done, units_failed, points_done, points_failed "
+                             "FROM campaigns WHERE state IN ('running', 'cancelling')")
+        for row in rows:
+            store = Path(row["store"])
+            if not (store / "zarr.json").exists():
+                continue
+            try:
+                plan = make_plan(parse_spec(json.loads(row["spec_json"])))
+                states = st_store.scan(plan, store).states
+            except Exception as exc:  # an interrupted template: nothing was committed
+                log.warning("campaign %s: could not scan its atlas for units without events: %s", row["id"], exc)
+                continue
+            seen = {r["unit"] for r in self.db.query(
+                "SELECT json_extract(data, '$.unit') AS unit FROM events WHERE campaign_id = ? AND type = 'unit'",
+                (row["id"],))}
+            final = atlas_counts(plan, states)
+            missing = [u for u in plan.units() if states[u.index] in (DONE, FAILED) and u.name not in seen]
+            counts = {k: row[k] for k in ("units_done", "units_failed", "points_done", "points_failed")}
+            for i, unit in enumerate(missing):
+                failed = bool(states[unit.index] == FAILED)
+                points = plan.points(unit)
+                counts["units_done"] += 1
+                counts["points_done"] += points
+                if failed:
+                    counts["units_failed"] += 1
+                    counts["points_failed"] += points
+                if i == len(missing) - 1:
+                    counts = {k: final[k] for k in counts}  # the atlas is the truth
+                self.db.update(row["id"], ("unit", {"unit": unit.name, "points": points, "failed": failed,
+                                                    "replayed": True, **counts,
+                                                    "units_total": final["units_total"],
+                                                    "points_total": final["points_total"]}), **counts)
+            if missing:
+                log.info("campaign %s: replayed %d unit event(s) committed before the restart", row["id"],
+                         len(missing))
 
     def recover(self) -> None:
         """After a restart: runs that were in progress go back to the queue (their atlases keep what they did)."""
@@ -246,8 +298,8 @@ class Dispatcher:
     def tick(self) -> None:
         for cid, run in list(self.runs.items()):
             if run.task.done():
+                self._settle(cid, run)  # a settle that fails (the database, for a moment) is tried again
                 del self.runs[cid]
-                self._settle(cid, run)
         for row in self.db.query("SELECT id, state FROM campaigns WHERE cancel_requested = 1 "
                                  "AND state IN ('queued', 'running')"):
             if row["state"] == "queued":
@@ -277,10 +329,30 @@ class Dispatcher:
             error = run.task.exception()
             outcome = None if error is not None else run.task.result()
         if error is not None:
-            log.error("campaign %s: run failed: %s: %s", cid, type(error).__name__, error)
-            self._set_state(cid, "failed", {"reason": f"{type(error).__name__}: {error}"[:500]},
-                            message=f"{type(error).__name__}: {error}"[:500], cancel_requested=0)
+            why = f"{type(error).__name__}: {error}"[:500]
+            counts = None
+            with contextlib.suppress(Exception):
+                counts = read_counts(parse_spec(json.loads(row["spec_json"])), Path(row["store"]))
+            if counts is not None and counts["units_done"] == counts["units_total"] and not cancelling:
+                # every unit is committed: the error came after the work (closing the store, say); the
+                # campaign did what it was for
+                log.warning("campaign %s: every unit is committed; an error after them is not a failure: %s",
+                            cid, why)
+                self.transient.pop(cid, None)
+                self._set_state(cid, "succeeded", {"units_computed": 0, "note": why}, cancel_requested=0, **counts)
+            elif st_store.is_transient(error) and self.transient.get(cid, 0) < self.TRANSIENT_RETRIES:
+                tries = self.transient[cid] = self.transient.get(cid, 0) + 1
+                delay = min(2.0 ** tries, 60.0)
+                self.not_before[cid] = time.monotonic() + delay
+                log.warning("campaign %s: transient error (%s); queued again, retry %d of %d in %.0f s", cid, why,
+                            tries, self.TRANSIENT_RETRIES, delay)
+                self._set_state(cid, "queued", {"reason": f"transient error, retried in {delay:.0f} s: {why}"})
+            else:
+                log.error("campaign %s: run failed: %s", cid, why)
+                self.transient.pop(cid, None)
+                self._set_state(cid, "failed", {"reason": why}, message=why, cancel_requested=0)
         elif outcome.kind == "complete":
+            self.transient.pop(cid, None)
             self._set_state(cid, "succeeded", {"units_computed": outcome.units_computed}, cancel_requested=0)
         elif outcome.kind == "stopped" or cancelling:
             self._set_state(cid, "cancelled", {"reason": "cancelled", "units_left": outcome.units_left},
@@ -296,7 +368,7 @@ class Dispatcher:
         busy = {r["spec_hash"] for r in running}
         queued = [r for r in self.db.query("SELECT id, owner, priority, number, spec_hash FROM campaigns "
                                            "WHERE state = 'queued' AND cancel_requested = 0")
-                  if r["spec_hash"] not in busy]
+                  if r["spec_hash"] not in busy and self.not_before.get(r["id"], 0) <= time.monotonic()]
         for row in fair_order(queued, Counter(r["owner"] for r in running), self.config.user_max_running):
             if free <= 0:
                 break
@@ -333,7 +405,8 @@ class Dispatcher:
                 data["error"] = res.error[:300]
             # the durable commit (an fsync) in a thread: the event loop keeps answering meanwhile; the
             # driver awaits it, so the unit events keep their order
-            await asyncio.to_thread(self.db.update, cid, ("unit", data), run_points=run_points, **counts)
+            await asyncio.to_thread(st_store.retry_transient, self.db.update, cid, ("unit", data),
+                                    run_points=run_points, **counts)
             self.notify()
 
         await asyncio.sleep(0)  # let _launch register the run

@@ -82,11 +82,13 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
     function (awaited before the next unit is handled)."""
     campaign = Campaign(spec.with_store(os.fspath(path)), retry_failed=retry_failed, progress=False,
                         say=lambda msg: log.info("%s: %s", path.name, msg))
-    await asyncio.to_thread(campaign.prepare)
+    # transient errors (no file descriptor left for a moment, ...) are retried here; the dispatcher retries a
+    # run that still ends in one, and fails a campaign only for an error of the atlas itself
+    await asyncio.to_thread(st_store.retry_transient, campaign.prepare)
     state = "finished"
     try:
-        counts = await asyncio.to_thread(lambda: atlas_counts(campaign.plan, st_store.scan(campaign.plan,
-                                                                                           campaign.path).states))
+        counts = await asyncio.to_thread(st_store.retry_transient, lambda: atlas_counts(
+            campaign.plan, st_store.scan(campaign.plan, campaign.path).states))
         if retry_failed:  # the failed units will be computed again: not done
             counts["units_done"] -= counts["units_failed"]
             counts["points_done"] -= counts["points_failed"]
@@ -236,9 +238,24 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
 # ---------------------------------------------------------------- read-outs
 def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
-    """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`)."""
+    """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`).
+
+    The reductions are :func:`sweep.queries.summary`'s; the rows are read off its arrays at once (not one
+    ``.sel`` per (branch, gamma, h), about 7 ms each: minutes for a large atlas)."""
     import sweep
     from sweep import queries
 
-    return queries.summary_rows(sweep.open_atlas(path), tol)
+    summ = queries.summary(sweep.open_atlas(path), tol).load().transpose("branch", "gamma", "h")
+    ints = ("points", "computed", "states", "failed")
+    floats = ("stable_fraction", "max_re_lambda", "omega_at", "c1_at")
+    cols = {k: summ[k].values.astype(np.int64).ravel().tolist() for k in ints}
+    for k in floats:
+        v = summ[k].values.astype(np.float64).ravel()
+        cols[k] = [None if x != x else x for x in v.tolist()]  # NaN as None
+    branch, gamma, h = (summ[d].values for d in ("branch", "gamma", "h"))
+    grid = np.meshgrid(np.arange(branch.size), np.arange(gamma.size), np.arange(h.size), indexing="ij")
+    ib, ig, ih = (g.ravel().tolist() for g in grid)
+    branch, gamma, h = branch.astype(int).tolist(), gamma.astype(float).tolist(), h.astype(float).tolist()
+    return [{"branch": branch[b], "gamma": gamma[g], "h": h[k], **{c: cols[c][i] for c in (*ints, *floats)}}
+            for i, (b, g, k) in enumerate(zip(ib, ig, ih))]
 

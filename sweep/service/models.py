@@ -53,7 +53,7 @@ class Campaign(BaseModel):
 class CampaignUpdate(BaseModel):
     """``PATCH /campaigns/{id}``: what may change after a submission."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "5" is not a priority (nor 5.0, nor true)
     priority: int = Field(ge=-100, le=100, description="higher starts first among its owner's queued campaigns")
 
 
@@ -91,6 +91,9 @@ class Caps(BaseModel):
     max_points: int
     max_cells: int
     max_body_bytes: int
+    max_units: int
+    max_chunk_files: int
+    user_max_streams: int
 
 
 class Queue(BaseModel):
