@@ -32,6 +32,7 @@ import contextlib
 import datetime as _dt
 import errno
 import json
+import logging
 import os
 import socket
 import subprocess
@@ -312,13 +313,18 @@ def is_transient(exc: BaseException | None) -> bool:
 def retry_transient(fn, *args, seconds: float = 60.0, first_delay: float = 0.05, **kwargs):
     """``fn(*args, **kwargs)``, called again with growing delays while it raises a transient error, for at most
     ``seconds``; any other error, or a transient one after that, is raised."""
-    deadline, delay = time.monotonic() + seconds, first_delay
+    deadline, delay, warned = time.monotonic() + seconds, first_delay, False
     while True:
         try:
             return fn(*args, **kwargs)
         except Exception as exc:
             if not is_transient(exc) or time.monotonic() + delay > deadline:
                 raise
+            if not warned:
+                warned = True
+                logging.getLogger("sweep.store").warning("transient error in %s: %s: %s; retrying for up to %.0f s",
+                                                         getattr(fn, "__name__", "a call"), type(exc).__name__, exc,
+                                                         seconds)
         time.sleep(delay)
         delay = min(delay * 2, 2.0)
 

@@ -11,47 +11,19 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import threading
 import time
 
 import httpx
 import pytest
 
-from tests.test_service_support import Service, add_token, child_env, sweep, tiny_spec, wait_for, wait_state
+from tests.test_service_security_support import EnvService
+from tests.test_service_support import add_token, sweep, tiny_spec, wait_for, wait_state
 
 pytestmark = pytest.mark.slow
 
 STREAM_MAX_SECONDS = 15  # the service's bound on one event stream here (its default is 30 min)
 MAX_BODY = 300_000
-
-
-class EnvService(Service):
-    """`sweep serve` with extra environment variables (the event-stream bound)."""
-
-    def __init__(self, *args, env: dict[str, str], **kw):
-        super().__init__(*args, **kw)
-        self.env = env
-
-    def start(self, *, connected: bool = True, timeout: float = 90) -> Service:
-        log = open(self.log_path, "a")
-        self.proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(self.state),
-                                      "--port", str(self.port), *self.args], stdout=log, stderr=subprocess.STDOUT,
-                                     env=child_env(**self.env), start_new_session=True)
-        log.close()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
-            try:
-                h = httpx.get(self.url + "/v1/health", timeout=2).json()
-                if h["scheduler"]["connected"] or not connected:
-                    return self
-            except (httpx.HTTPError, ValueError):
-                pass
-            time.sleep(0.2)
-        raise AssertionError(f"sweep serve did not come up in {timeout} s:\n{self.log()[-3000:]}")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +35,7 @@ def held(tmp_path_factory):
                          "--user-max-queued", "10", env={"SWEEP_SERVE_STREAM_MAX_SECONDS": str(STREAM_MAX_SECONDS)})
     service.tokens = tokens
     try:
-        service.start(connected=False)
+        service.start(connected=False, timeout=120)
         yield service
     finally:
         service.stop()

@@ -1,0 +1,83 @@
+"""Helpers of the security tests of the service: a `sweep serve` with extra environment variables or a wrapper,
+and a dask scheduler with workers of its own (no nanny: nothing to time out while a loaded machine starts them).
+
+Not a test module itself (it holds no tests); the ``test_`` prefix keeps it with the files it serves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+
+from tests.test_service_support import Service, child_env, free_port, kill_group
+
+
+class EnvService(Service):
+    """`sweep serve` with extra environment variables, optionally run through ``python WRAPPER`` (which must
+    end by running ``sweep.cli.main`` with the arguments it was given)."""
+
+    def __init__(self, *args, env: dict[str, str] | None = None, wrapper: Path | None = None, **kw):
+        super().__init__(*args, **kw)
+        self.env, self.wrapper = env or {}, wrapper
+
+    def start(self, *, connected: bool = True, timeout: float = 300) -> Service:
+        log = open(self.log_path, "a")
+        entry = [os.fspath(self.wrapper)] if self.wrapper else ["-m", "sweep.cli"]
+        self.proc = subprocess.Popen([sys.executable, *entry, "serve", "--state", os.fspath(self.state),
+                                      "--port", str(self.port), *self.args], stdout=log, stderr=subprocess.STDOUT,
+                                     env=child_env(**self.env), start_new_session=True)
+        log.close()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
+            try:
+                h = httpx.get(self.url + "/v1/health", timeout=2).json()
+                if h["scheduler"]["connected"] or not connected:
+                    return self
+            except (httpx.HTTPError, ValueError):
+                pass
+            time.sleep(0.2)
+        raise AssertionError(f"sweep serve did not come up in {timeout} s:\n{self.log()[-3000:]}")
+
+
+@contextlib.contextmanager
+def dask_cluster(directory: Path, workers: int = 2) -> Iterator[str]:
+    """A `dask scheduler` and ``workers`` single-threaded `dask worker --no-nanny` processes on 127.0.0.1."""
+    directory.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = Path(sys.executable).parent / "dask"
+    log = open(directory / "dask.log", "w")
+    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--dashboard-address", "127.0.0.1:0", "--no-show"], env=child_env(), stdout=log,
+                              stderr=subprocess.STDOUT, start_new_session=True)]
+    for _ in range(workers):
+        procs.append(subprocess.Popen([str(dask), "worker", address, "--no-nanny", "--nthreads", "1", "--host",
+                                       "127.0.0.1", "--no-dashboard", "--memory-limit", "0"], env=child_env(),
+                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=directory))
+    try:
+        from distributed import Client
+
+        with Client(address, timeout=120) as client:
+            client.wait_for_workers(workers, timeout=240)
+        yield address
+    finally:
+        for proc in reversed(procs):
+            kill_group(proc, signal.SIGTERM)
+        for proc in reversed(procs):
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                kill_group(proc, signal.SIGKILL)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=10)
+        log.close()
