@@ -238,24 +238,50 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
 # ---------------------------------------------------------------- read-outs
 def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
-    """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`).
+    """The rows of ``sweep show --json``: per (branch, gamma, h), the numbers of :func:`sweep.queries.summary`.
 
-    The reductions are :func:`sweep.queries.summary`'s; the rows are read off its arrays at once (not one
-    ``.sel`` per (branch, gamma, h), about 7 ms each: minutes for a large atlas)."""
-    import sweep
-    from sweep import queries
+    The same definitions (PHYSICS.md section 5: stable iff status ok and ``max_re_lambda <= tol``; the
+    largest growth rate over (c1, omega) among the points with a state, the first one on ties), computed
+    here with numpy on the two arrays they need, each read once, whole, without dask (the xarray path
+    reads ``status`` three times and ``max_re_lambda`` twice through a dask graph of one task per chunk:
+    its cost grows with the units, about 7 ms per (branch, gamma, h) row). ``sweep show`` keeps the
+    xarray path; the service's tests check that the two agree row for row."""
+    import xarray as xr
 
-    summ = queries.summary(sweep.open_atlas(path), tol).load().transpose("branch", "gamma", "h")
-    ints = ("points", "computed", "states", "failed")
-    floats = ("stable_fraction", "max_re_lambda", "omega_at", "c1_at")
-    cols = {k: summ[k].values.astype(np.int64).ravel().tolist() for k in ints}
-    for k in floats:
-        v = summ[k].values.astype(np.float64).ravel()
-        cols[k] = [None if x != x else x for x in v.tolist()]  # NaN as None
-    branch, gamma, h = (summ[d].values for d in ("branch", "gamma", "h"))
-    grid = np.meshgrid(np.arange(branch.size), np.arange(gamma.size), np.arange(h.size), indexing="ij")
-    ib, ig, ih = (g.ravel().tolist() for g in grid)
-    branch, gamma, h = branch.astype(int).tolist(), gamma.astype(float).tolist(), h.astype(float).tolist()
-    return [{"branch": branch[b], "gamma": gamma[g], "h": h[k], **{c: cols[c][i] for c in (*ints, *floats)}}
-            for i, (b, g, k) in enumerate(zip(ib, ig, ih))]
+    from sweep.plan import DIMS
+    from sweep.storage import location
+    from workers import status as st
 
+    ds = xr.open_zarr(location(path).zarr_store(read_only=True), consolidated=True, chunks=None)
+    status = ds["status"].transpose(*DIMS).values
+    lam = ds["max_re_lambda"].transpose(*DIMS).values
+    nb, ng, nh, nc, no = status.shape
+    status, lam = status.reshape(nb, ng, nh, nc * no), lam.reshape(nb, ng, nh, nc * no)
+    ok = status == st.OK
+    states = ok.sum(-1)
+    computed = (status != st.NOT_COMPUTED).sum(-1)
+    failed = (status == st.FAILED).sum(-1)
+    with np.errstate(invalid="ignore"):
+        stable = (ok & (lam <= tol)).sum(-1)
+    lam_ok = np.where(ok, lam, np.nan)
+    valid = ~np.isnan(lam_ok).all(-1)
+    idx = np.where(np.isnan(lam_ok), -np.inf, lam_ok).argmax(-1)
+    best = np.take_along_axis(lam_ok, idx[..., None], -1)[..., 0]
+    c1, omega = ds["c1"].values, ds["omega"].values
+    coords = [ds[d].values for d in ("branch", "gamma", "h")]
+
+    def num(x) -> float | None:
+        x = float(x)
+        return None if x != x else x
+
+    rows = []
+    for i in np.ndindex(nb, ng, nh):
+        has = bool(valid[i])
+        rows.append({"branch": int(coords[0][i[0]]), "gamma": float(coords[1][i[1]]), "h": float(coords[2][i[2]]),
+                     "points": int(nc * no), "computed": int(computed[i]), "states": int(states[i]),
+                     "failed": int(failed[i]),
+                     "stable_fraction": float(stable[i] / states[i]) if states[i] else None,
+                     "max_re_lambda": num(best[i]) if has else None,
+                     "omega_at": float(omega[idx[i] % no]) if has else None,
+                     "c1_at": float(c1[idx[i] // no]) if has else None})
+    return rows
