@@ -294,3 +294,21 @@ def test_duplicate_spec_of_another_user_is_accepted_and_names_no_foreign_id(held
         assert rr.status_code == 202 and rb2.json()["id"] not in rr.text, rr.text
         for c, cid in ((a, alice_id), (b, rb2.json()["id"])):
             c.post(f"/campaigns/{cid}/cancel")
+
+
+def test_response_cache_is_bounded_in_bytes():
+    """The caches of serialized campaigns and summaries hold at most their byte bound (least recently used out)."""
+    from sweep.service.app import BoundedCache
+
+    cache = BoundedCache(1_000_000)
+    body = b"x" * 200_000  # a campaign with a big spec
+    for i in range(10_000):
+        cache.put(f"c_{i}", (i, 1), body)
+        assert cache.size <= 1_000_000
+    assert len(cache) == 5 and cache.get("c_9999", (9999, 1)) == body
+    assert cache.get("c_9999", (9999, 2)) is None  # another version of the row: a miss
+    cache.get("c_9995", (9995, 1))  # used: kept over the older ones
+    cache.put("c_new", 0, body)
+    assert cache.get("c_9995", (9995, 1)) == body and cache.get("c_9996", (9996, 1)) is None
+    cache.put("huge", 0, b"x" * 600_000)  # over a quarter of the bound: not kept
+    assert cache.get("huge", 0) is None and cache.size <= 1_000_000
