@@ -177,7 +177,10 @@ def test_revocation_ends_long_poll_and_event_stream(held):
         time.sleep(1.0)  # let the long poll reach its wait (it passes also if it arrives after the revocation)
         r = sweep("serve", "token", "revoke", "hank", "--state", os.fspath(held.state))
         assert r.returncode == 0, r.stderr
-        lines += list(it)  # the server ends the stream (a read timeout here means it did not)
+        revoked = time.monotonic()
+        for line in it:  # the server ends the stream (on main it stayed open, with keep-alives)
+            lines.append(line)
+            assert time.monotonic() - revoked < 30, "the stream outlived its revoked token"
         poller.join(60)
     assert result["poll"].status_code == 401, (result["poll"].status_code, result["poll"].text[:300])
     assert not any(line.startswith("event: state") or line.startswith("event: unit") for line in lines[1:]), lines
