@@ -584,7 +584,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     # ---- events
     @router.get("/campaigns/{cid}/events", response_model=m.EventPage, responses={
-        **_responses(404), 200: {"description": "a JSON page, or with `Accept: text/event-stream` a live stream "
+        **_responses(404, 429), 200: {"description": "a JSON page, or with `Accept: text/event-stream` a live stream "
                                  "(`id:` is the event number; resume with `Last-Event-ID`)",
                                  "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
     async def events(cid: str, request: Request, user: UserDep,
