@@ -82,11 +82,13 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
     function (awaited before the next unit is handled)."""
     campaign = Campaign(spec.with_store(os.fspath(path)), retry_failed=retry_failed, progress=False,
                         say=lambda msg: log.info("%s: %s", path.name, msg))
-    await asyncio.to_thread(campaign.prepare)
+    # transient errors (no file descriptor left for a moment, ...) are retried here; the dispatcher retries a
+    # run that still ends in one, and fails a campaign only for an error of the atlas itself
+    await asyncio.to_thread(st_store.retry_transient, campaign.prepare)
     state = "finished"
     try:
-        counts = await asyncio.to_thread(lambda: atlas_counts(campaign.plan, st_store.scan(campaign.plan,
-                                                                                           campaign.path).states))
+        counts = await asyncio.to_thread(st_store.retry_transient, lambda: atlas_counts(
+            campaign.plan, st_store.scan(campaign.plan, campaign.path).states))
         if retry_failed:  # the failed units will be computed again: not done
             counts["units_done"] -= counts["units_failed"]
             counts["points_done"] -= counts["points_failed"]
@@ -236,9 +238,50 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
 # ---------------------------------------------------------------- read-outs
 def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
-    """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`)."""
-    import sweep
-    from sweep import queries
+    """The rows of ``sweep show --json``: per (branch, gamma, h), the numbers of :func:`sweep.queries.summary`.
 
-    return queries.summary_rows(sweep.open_atlas(path), tol)
+    The same definitions (PHYSICS.md section 5: stable iff status ok and ``max_re_lambda <= tol``; the
+    largest growth rate over (c1, omega) among the points with a state, the first one on ties), computed
+    here with numpy on the two arrays they need, each read once, whole, without dask (the xarray path
+    reads ``status`` three times and ``max_re_lambda`` twice through a dask graph of one task per chunk:
+    its cost grows with the units, about 7 ms per (branch, gamma, h) row). ``sweep show`` keeps the
+    xarray path; the service's tests check that the two agree row for row."""
+    import xarray as xr
 
+    from sweep.plan import DIMS
+    from sweep.storage import location
+    from workers import status as st
+
+    ds = xr.open_zarr(location(path).zarr_store(read_only=True), consolidated=True, chunks=None)
+    status = ds["status"].transpose(*DIMS).values
+    lam = ds["max_re_lambda"].transpose(*DIMS).values
+    nb, ng, nh, nc, no = status.shape
+    status, lam = status.reshape(nb, ng, nh, nc * no), lam.reshape(nb, ng, nh, nc * no)
+    ok = status == st.OK
+    states = ok.sum(-1)
+    computed = (status != st.NOT_COMPUTED).sum(-1)
+    failed = (status == st.FAILED).sum(-1)
+    with np.errstate(invalid="ignore"):
+        stable = (ok & (lam <= tol)).sum(-1)
+    lam_ok = np.where(ok, lam, np.nan)
+    valid = ~np.isnan(lam_ok).all(-1)
+    idx = np.where(np.isnan(lam_ok), -np.inf, lam_ok).argmax(-1)
+    best = np.take_along_axis(lam_ok, idx[..., None], -1)[..., 0]
+    c1, omega = ds["c1"].values, ds["omega"].values
+    coords = [ds[d].values for d in ("branch", "gamma", "h")]
+
+    def num(x) -> float | None:
+        x = float(x)
+        return None if x != x else x
+
+    rows = []
+    for i in np.ndindex(nb, ng, nh):
+        has = bool(valid[i])
+        rows.append({"branch": int(coords[0][i[0]]), "gamma": float(coords[1][i[1]]), "h": float(coords[2][i[2]]),
+                     "points": int(nc * no), "computed": int(computed[i]), "states": int(states[i]),
+                     "failed": int(failed[i]),
+                     "stable_fraction": float(stable[i] / states[i]) if states[i] else None,
+                     "max_re_lambda": num(best[i]) if has else None,
+                     "omega_at": float(omega[idx[i] % no]) if has else None,
+                     "c1_at": float(c1[idx[i] // no]) if has else None})
+    return rows
