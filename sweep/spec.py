@@ -33,8 +33,9 @@ __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "Campaign
            "ATLAS_FIELDS", "BYTES_PER_POINT", "DEFAULT_C1_PER_UNIT", "loads_spec_text", "nesting_depth",
            "MAX_SPEC_DEPTH"]
 
-# bytes per grid point on disk, uncompressed: 9 float64 variables, newton_iterations int32, status int8
-BYTES_PER_POINT = 9 * 8 + 4 + 1
+# bytes per grid point on disk, uncompressed: 10 float64 variables, newton_iterations int32, status int8
+# (a literal, so that parsing a spec does not import the numerics; tests/test_spec.py checks it against VARIABLES)
+BYTES_PER_POINT = 10 * 8 + 4 + 1
 DEFAULT_MAX_POINTS = 100_000_000
 # c1 values per unit when `run.c1_per_unit` is left out; a shorter c1 axis is one unit along c1 (see CampaignSpec)
 DEFAULT_C1_PER_UNIT = 8

@@ -285,3 +285,12 @@ def test_importing_sweep_does_not_import_dask_zarr_or_xarray():
             "assert callable(sweep.run) and callable(sweep.resume) and callable(sweep.open_atlas)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_bytes_per_point_is_the_sum_over_the_atlas_variables():
+    import numpy as np
+
+    from sweep.spec import BYTES_PER_POINT
+    from workers.states import VARIABLES
+
+    assert BYTES_PER_POINT == sum(np.dtype(dtype).itemsize for dtype in VARIABLES.values())
