@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "sweep.cli_simulate",   # simulate
     "sweep.cli_plot",       # plot, paper
     "sweep.cli_serve",      # serve, submit, campaigns, watch, cancel
+    "sweep.cli_boundaries", # boundaries
 ]
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from sweep.spec import CampaignSpec, spec_hash
 from workers import status as st
 
-__all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "PENDING", "DONE", "FAILED"]
+__all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "PENDING", "DONE", "FAILED",
+           "PanelUnit", "panel_units", "traceable_panels", "panel_key"]
 
 DIMS = ("branch", "gamma", "h", "c1", "omega")
 
@@ -90,6 +91,48 @@ class Plan:
     def key(self, unit: Unit) -> str:
         """The deterministic dask task key of a unit (same spec, same unit -> same key)."""
         return f"sweep-unit-{self.hash[:16]}-{unit.name}"
+
+
+@dataclass(frozen=True)
+class PanelUnit:
+    """A boundary-tracing unit: one (branch, gamma, h) panel of the atlas, all of its (omega, c1) plane.
+
+    Its result is the panel's group ``boundary_panels/<name>`` in the store (:mod:`sweep.boundaries`).
+    """
+
+    index: tuple[int, int, int]
+    branch: int
+    gamma: float
+    h: float
+
+    @property
+    def name(self) -> str:
+        return "-".join(str(i) for i in self.index)
+
+    @property
+    def selection(self) -> dict[str, int]:
+        """The panel in the atlas, as integer indices (for ``ds.isel``)."""
+        ib, ig, ih = self.index
+        return {"branch": ib, "gamma": ig, "h": ih}
+
+
+def panel_units(plan: Plan) -> list[PanelUnit]:
+    """Every panel of the plan, in plan order."""
+    axes = plan.spec.axes
+    return [PanelUnit((ib, ig, ih), int(axes["branch"][ib]), float(axes["gamma"][ig]), float(axes["h"][ih]))
+            for ib, ig, ih in np.ndindex(*plan.unit_shape[:3])]
+
+
+def traceable_panels(plan: Plan, states: np.ndarray) -> list[PanelUnit]:
+    """The panels whose every unit is committed (done or failed): their boundaries can be traced."""
+    states = np.asarray(states)
+    committed = (states != PENDING).all(axis=-1)
+    return [p for p in panel_units(plan) if committed[p.index]]
+
+
+def panel_key(plan: Plan, panel: PanelUnit, options: str) -> str:
+    """The deterministic dask task key of a panel's tracing (same spec, options and panel -> same key)."""
+    return f"sweep-boundaries-{plan.hash[:12]}-{options[:8]}-{panel.name}"
 
 
 def make_plan(spec: CampaignSpec) -> Plan:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import sys
 import time
@@ -628,3 +629,131 @@ def resume_campaign(store: str | os.PathLike, **kw) -> CampaignResult:
 
 
 __all__ += ["resume_campaign", "PENDING"]
+
+
+# ---------------------------------------------------------------- boundary tracing: a second kind of unit
+def run_boundary_unit(store: str, panel, options: dict[str, Any], run_id: str | None) -> dict[str, Any]:
+    """The dask task of a :class:`sweep.plan.PanelUnit`: trace one panel's boundaries and commit its group."""
+    from sweep import boundaries as bnd
+
+    cpu0 = time.thread_time()
+    t0 = time.perf_counter()
+    table, result = bnd.trace_unit(store, panel, options)
+    st_store.write_boundary_panel(store, panel, table, bnd.options_hash(options), run_id)
+    return {"panel": panel.name, "curves": len(result.curves), "points": int(table.sizes.get("point", 0)),
+            "evaluations": result.evaluations, "unresolved_edges": result.unresolved_edges,
+            "compute_seconds": result.seconds, "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.thread_time() - cpu0}
+
+
+@dataclass
+class BoundaryResult:
+    store: str
+    panels_total: int
+    panels_already_done: int
+    panels_traced: int = 0
+    panels_failed: int = 0
+    panels_skipped: int = 0  # panels of the atlas whose units are not all committed yet
+    compute_seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    threads: int = 0
+    summaries: list[dict[str, Any]] = field(default_factory=list)
+
+
+def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, existence: bool = True, refine: int = 1,
+                   retrace: bool = False, workers: int | None = None, scheduler: str | None = None, client=None,
+                   say: Callable[[str], None] | None = _say, dashboard_address: str | None = ":0",
+                   stop=None) -> BoundaryResult:
+    """Trace the boundaries of every complete panel of an atlas as dask tasks, then write the ``boundaries`` table.
+
+    The same engine as the units: the store lock, deterministic task keys, a commit per panel (its group's
+    commit attribute), so a killed tracing resumes with the panels not yet committed and gives the same
+    curves. ``retrace``: trace every panel again. ``stop``: as for :func:`run_campaign`.
+    """
+    from distributed import as_completed
+
+    from sweep import boundaries as bnd
+    from sweep.plan import panel_key, panel_units, traceable_panels
+
+    say = say or (lambda msg: None)
+    if refine < 0:
+        raise InputError(f"`--refine` must be 0 or more (got {refine}).")
+    path = st_store.store_path(store)
+    loc = location(path)
+    if not loc.exists("zarr.json"):
+        raise StoreError(f"no atlas at {os.fspath(path)!r}")
+    spec = st_store.read_spec(path)
+    plan = make_plan(spec)
+    options = bnd.options_doc(finite_size=finite_size, existence=existence, refine=refine)
+    ohash = bnd.options_hash(options)
+    own_client = cluster = None
+    if client is None and scheduler is not None:
+        own_client = client = _connect(scheduler)
+    lock = st_store.StoreLock(path)
+    try:
+        lock.acquire()
+        if lock.notice:
+            say(lock.notice)
+        panels = panel_units(plan)
+        ready = traceable_panels(plan, st_store.scan(plan, path).states)
+        done = set() if retrace else st_store.boundary_panels_done(path, ohash)
+        pending = [p for p in ready if p.name not in done]
+        result = BoundaryResult(os.fspath(path), len(panels), len(ready) - len(pending),
+                                panels_skipped=len(panels) - len(ready))
+        if result.panels_skipped:
+            say(f"{result.panels_skipped} of {len(panels)} panels are not complete in the atlas; not traced "
+                f"(`sweep resume {os.fspath(path)}` first)")
+        say(f"boundaries: {result.panels_already_done} of {len(ready)} panels traced, {len(pending)} to trace")
+        if pending:
+            if client is None:
+                from distributed import Client
+
+                cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
+                own_client = client = Client(cluster)
+            result.threads = sum(client.nthreads().values())
+            t0 = time.perf_counter()
+            futures, submitted = {}, []
+            for p in pending:
+                fut = client.submit(run_boundary_unit, loc.for_workers(), p, options, lock.run_id,
+                                    key=f"{panel_key(plan, p, ohash)}-{lock.run_id[:8]}",
+                                    pure=False)
+                futures[fut.key] = p
+                submitted.append(fut)
+            for fut in as_completed(submitted):
+                p = futures[fut.key]
+                if fut.status == "finished":
+                    s = fut.result()
+                    result.panels_traced += 1
+                    result.compute_seconds += s["compute_seconds"]
+                    result.cpu_seconds += s["cpu_seconds"]
+                    result.summaries.append(s)
+                    say(f"panel {p.name} (branch={p.branch}, gamma={p.gamma:g}, h={p.h:g}): {s['curves']} curves, "
+                        f"{s['points']} points, {s['evaluations']} spectra, {s['compute_seconds']:.1f} s")
+                else:
+                    result.panels_failed += 1
+                    say(f"panel {p.name} failed: {_one_line(_exception(fut) or fut.status)}; it stays untraced")
+                fut.release()
+                if _stopped(stop):
+                    break
+            result.wall_seconds = time.perf_counter() - t0
+        traced = st_store.boundary_panels_done(path, ohash)
+        tables = [st_store.read_boundary_panel(path, p.name) for p in panels if p.name in traced]
+        if tables:
+            table = bnd.combine(tables, {"sweep_spec_hash": plan.hash, "options": json.dumps(options),
+                                         "options_hash": ohash})
+            st_store.write_boundaries(path, table)
+            say(f"boundaries: {int(table.sizes['curve'])} curves, {int(table.sizes['point'])} points in "
+                f"{len(tables)} panels; xarray.open_zarr({os.fspath(path)!r}, group='boundaries')")
+        return result
+    finally:
+        lock.release()
+        if own_client is not None:
+            with contextlib.suppress(Exception):
+                own_client.close(timeout=10)
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=10)
+
+
+__all__ += ["run_boundary_unit", "run_boundaries", "BoundaryResult"]

@@ -688,3 +688,84 @@ def open_dataset(store):
 
 __all__ += ["lock_owner", "read_lock", "stale_reason", "chunk_file", "failed_arrays", "PENDING", "DONE", "FAILED",
             "StaleRunError", "reachable", "open_dataset", "is_url"]
+
+
+# ---------------------------------------------------------------- boundary groups (the tracing units)
+BOUNDARIES_GROUP = "boundaries"  # the traced curves of the whole atlas: xarray.open_zarr(store, group="boundaries")
+BOUNDARY_PANELS_GROUP = "boundary_panels"  # one group per traced panel (the units' results), boundary_panels/<name>
+BOUNDARY_COMMIT = "sweep_boundaries_options"  # a panel group's commit marker: the tracing options' hash, set last
+
+
+def write_boundary_panel(path, panel, table, options: str, run_id: str | None = None) -> None:
+    """Write one traced panel's table (an ``xarray.Dataset``) as ``boundary_panels/<panel.name>``, the commit last.
+
+    The group is replaced whole; until its commit attribute is set it counts as not traced.
+    """
+    import zarr
+
+    loc = location(path)
+    group = f"{BOUNDARY_PANELS_GROUP}/{panel.name}"
+    _check_lock(loc, run_id, panel)
+    ctx = _quiet_zarr()
+    try:
+        table.to_zarr(loc.zarr_store(), group=group, mode="w", zarr_format=3, consolidated=False)
+        _check_lock(loc, run_id, panel)
+        zarr.open_group(loc.zarr_store(), path=group, mode="r+").attrs[BOUNDARY_COMMIT] = options
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def boundary_panels_done(path, options: str) -> set[str]:
+    """The names of the panels traced (committed) with these options."""
+    import zarr
+
+    loc = location(path)
+    done = set()
+    try:
+        root = zarr.open_group(loc.zarr_store(read_only=True), path=BOUNDARY_PANELS_GROUP, mode="r",
+                               use_consolidated=False)
+    except Exception:  # no panel traced yet
+        return done
+    for name, node in root.groups():
+        if node.attrs.get(BOUNDARY_COMMIT) == options:
+            done.add(name)
+    return done
+
+
+def read_boundary_panel(path, name: str):
+    import xarray as xr
+
+    loc = location(path)
+    return xr.open_zarr(loc.zarr_store(read_only=True), group=f"{BOUNDARY_PANELS_GROUP}/{name}",
+                        consolidated=False).load()
+
+
+def write_boundaries(path, table) -> None:
+    """Write the combined table as the ``boundaries`` group (driver only, under the lock) and re-consolidate."""
+    import zarr
+
+    loc = location(path)
+    ctx = _quiet_zarr()
+    try:
+        table.to_zarr(loc.zarr_store(), group=BOUNDARIES_GROUP, mode="w", zarr_format=3, consolidated=False)
+        zarr.consolidate_metadata(loc.zarr_store())
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def open_boundaries(path):
+    """The ``boundaries`` group as an ``xarray.Dataset`` (loaded), or None if the atlas was never traced."""
+    import xarray as xr
+
+    loc = location(path)
+    if not loc.exists(f"{BOUNDARIES_GROUP}/zarr.json"):
+        return None
+    ctx = _quiet_zarr()
+    try:
+        return xr.open_zarr(loc.zarr_store(read_only=True), group=BOUNDARIES_GROUP, consolidated=False).load()
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+__all__ += ["BOUNDARIES_GROUP", "BOUNDARY_PANELS_GROUP", "write_boundary_panel", "boundary_panels_done",
+            "read_boundary_panel", "write_boundaries", "open_boundaries"]

@@ -18,7 +18,8 @@ from workers.lattice import Lattice, general_residual, make_lattice, phase_locke
 from workers.problems import GeneralProblem, PhaseLockedProblem
 from workers.stability import Spectrum, general_spectrum, phase_locked_spectrum
 
-__all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU"]
+__all__ = ["METHODS", "VARIABLES", "EdgeState", "LineResult", "solve_line", "solve_point", "START_NU",
+           "continuation_settings"]
 
 METHODS = ("phase-locked", "general")
 START_NU = 2e-3  # where the branch is started from the onset profile (PHYSICS.md section 7)
@@ -94,6 +95,19 @@ class LineResult:
     states: list[EdgeState] = field(default_factory=list)
 
 
+def _accept(x_old: np.ndarray, x_new: np.ndarray) -> bool:
+    """A continuation step is a jump to another state if the power changes by more than a factor 3."""
+    p_old, p_new = float(np.dot(x_old, x_old)), float(np.dot(x_new, x_new))
+    if not np.isfinite(p_new) or p_new < 0.1 * min(p_old, 1.0):
+        return False
+    return p_new <= 3.0 * p_old + 1e-12 and p_new >= p_old / 3.0
+
+
+def continuation_settings(tol: float = 1e-10, max_iter: int = 30) -> Settings:
+    """The continuation settings of every omega line (also used by the boundary tracing, to meet the same states)."""
+    return Settings(tol=tol, max_iter=max_iter, accept=_accept)
+
+
 def _empty_arrays(n: int) -> dict[str, np.ndarray]:
     out = {}
     for name, dtype in VARIABLES.items():
@@ -143,16 +157,7 @@ def solve_line(omega, c1: float, h: float, gamma: float, branch: int, *, cells: 
     phi0 = cf.onset_profile(nu_start, lat.sites, c1, c2)
     slope = cf.onset_slope(c1, c2)
 
-    def power_of(x):
-        return float(np.dot(x, x))
-
-    def accept(x_old, x_new):
-        p_old, p_new = power_of(x_old), power_of(x_new)
-        if not np.isfinite(p_new) or p_new < 0.1 * min(p_old, 1.0):
-            return False
-        return p_new <= 3.0 * p_old + 1e-12 and p_new >= p_old / 3.0
-
-    settings = Settings(tol=tol, max_iter=max_iter, accept=accept)
+    settings = continuation_settings(tol, max_iter)
     z = cf.zeta(h, gamma, branch) if not (h == 0 and gamma == 0) else 1.0 + 0j
     if method == "phase-locked":
         problem = PhaseLockedProblem(lat)
