@@ -81,6 +81,16 @@ def _open(path: str):
         raise InputError(f"`store`: {path!r} is not an atlas or a simulation dataset ({type(exc).__name__})") from None
 
 
+def _boundaries(path: str):
+    """The traced boundaries of an atlas (``sweep boundaries``), or None (then the grid contour is drawn)."""
+    from sweep import store as st_store
+
+    try:
+        return st_store.open_boundaries(st_store.store_path(path))
+    except Exception:  # noqa: BLE001 - not an atlas with boundaries: draw the grid contour
+        return None
+
+
 def make_plot(ds, kind: str | None, args) -> object:
     """The figure for ``sweep plot`` (a matplotlib Figure)."""
     from matplotlib.figure import Figure
@@ -104,15 +114,20 @@ def make_plot(ds, kind: str | None, args) -> object:
         fig = Figure(figsize=(5.5, 4.4), layout="constrained")
         plot_spacetime(ds, ax=fig.subplots())
         return fig
+    traced = _boundaries(args.store) if kind in ("heatmap", "branches") else None
     if kind == "heatmap":
         fig = Figure(figsize=(5.6, 5.0), layout="constrained")
-        plots.plot_heatmap(ds, ax=fig.subplots(), x=args.x, scale=args.scale, tol=tol, **sel)
-        plots._footer(fig, None, plots.SIGN_NOTE, f"black contour: stability boundary (max Re λ = {tol:g})")
+        d = plots.plot_heatmap(ds, ax=fig.subplots(), x=args.x, scale=args.scale, tol=tol, boundaries=traced, **sel)
+        if d.traced:
+            d.ax.legend(handles=plots.boundary_legend_handles([d.traced]), loc="lower left", fontsize=6)
+        plots._footer(fig, None, plots.SIGN_NOTE, "black lines: the traced stability boundaries (max Re λ = 0; "
+                      "solid exponential, dash-dotted oscillatory)" if traced is not None else
+                      f"black contour: stability boundary (max Re λ = {tol:g})")
         return fig
     if kind == "branches":
         branches = [int(b) for b in ds.branch.values]
         fig, _ = plots.heatmap_figure([(ds, dict(sel, branch=b)) for b in branches], tol=tol, x=args.x,
-                                      scale=args.scale)
+                                      scale=args.scale, boundaries=None if traced is None else [traced] * len(branches))
         return fig
     if kind == "power":
         fig, _ = plots.power_figure([(ds, dict(sel, c1=args.c1))], tol=tol)

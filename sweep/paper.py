@@ -275,20 +275,44 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
                         {"states": states, "axes": axes})
 
 
+def _traced(stores: dict, cases) -> list | None:
+    """The traced boundaries (``sweep boundaries``) of the Fig. 5 atlases, one per case, or None if not traced."""
+    from sweep.store import open_boundaries
+
+    tables = {name: open_boundaries(stores[name]) for name in ("paper_fig5_conservative", "paper_fig5_driven")}
+    if any(t is None for t in tables.values()):
+        return None
+    return [tables["paper_fig5_conservative" if c["gamma"] == 0 else "paper_fig5_driven"] for c in cases]
+
+
+def trace_fig5(stores: dict, client, progress: bool, timings: dict | None = None) -> None:
+    """Trace the boundaries of the Fig. 5 atlases (``sweep boundaries``) on the same client."""
+    from sweep.runner import run_boundaries
+
+    for name in ("paper_fig5_conservative", "paper_fig5_driven"):
+        _say(f"[sweep paper] boundaries of {name}", progress)
+        t0 = time.perf_counter()
+        run_boundaries(stores[name], client=client, say=(lambda m: _say(m, progress)))
+        if timings is not None:
+            timings[f"boundaries {name}"] = time.perf_counter() - t0
+
+
 def fig5(outdir: Path, stores: dict, tol: float) -> FigureRecord:
     import sweep
 
     cons = sweep.open_atlas(stores["paper_fig5_conservative"])
     drv = sweep.open_atlas(stores["paper_fig5_driven"])
     panels = [(cons if c["gamma"] == 0 else drv, dict(branch=c["branch"], gamma=c["gamma"], h=c["h"])) for c in CASES]
-    fig, drawn = plots.heatmap_figure(panels, tol=tol, labels="abc")
+    traced = _traced(stores, CASES)
+    fig, drawn = plots.heatmap_figure(panels, tol=tol, labels="abc", boundaries=traced)
     fractions = []
     for c, d in zip(CASES, drawn):
         ok = np.isfinite(d.values)
         fractions.append(f"({c['label']}) {d.stable[ok].mean():.0%} of the states stable" if ok.any() else "")
     return FigureRecord("fig5", "Fig. 5: max Re λ over (ω, c1)",
                         "Diverging colour scale centred at zero (blue stable, red unstable), symmetric-log beyond "
-                        f"±{plots.SYMLOG_LINTHRESH:g}; black contour: the stability boundary; dashed: the analytic "
+                        f"±{plots.SYMLOG_LINTHRESH:g}; black lines: the traced stability boundaries (solid "
+                        "exponential, dash-dotted oscillatory; circles: type changes); dashed: the analytic "
                         "existence region 0 < ν_s < |c2 − c1|; grey: no state (light: below onset). Dots: the "
                         "instability is carried by a bulk mode of the finite lattice (PHYSICS.md §5); slashes: "
                         "delocalized states. " + "; ".join(fractions) + ".",
@@ -437,6 +461,7 @@ def paper(outdir, *, quick: bool = False, workers: int | None = None, scheduler:
     timings["cluster start"] = time.perf_counter() - t0
     try:
         stores = run_atlases(outdir, quick=quick, client=client, progress=progress, timings=timings)
+        trace_fig5(stores, client, progress, timings)
         _say("[sweep paper] simulations (reduced and Klein–Gordon, three cases)", progress)
         t1 = time.perf_counter()
         sims = _simulate_all(client, cells=cells, sim=sim)

@@ -63,6 +63,9 @@ __all__ = [
     "zero_spectrum_figure",
     "chart_figure",
     "save_figure",
+    "draw_boundaries",
+    "boundary_legend_handles",
+    "BOUNDARY_STYLES",
 ]
 
 STABILITY_TOL = 1e-6
@@ -228,12 +231,84 @@ class HeatmapDrawn:
     hatched: dict[str, np.ndarray] = field(default_factory=dict)  # "bulk_mode", "delocalized" -> bool (c1, x)
     boundary: dict[str, object] = field(default_factory=dict)  # "onset", "band" -> Line2D
     norm: object = None
+    traced: dict = field(default_factory=dict)  # (kind, type) -> Line2D of the traced boundaries
+
+
+# traced boundaries (sweep.boundaries): the type as line style
+BOUNDARY_STYLES = {
+    ("stability", "exponential"): {"color": "k", "ls": "-", "lw": 1.3},
+    ("stability", "oscillatory"): {"color": "k", "ls": (0, (5, 1.5, 1, 1.5)), "lw": 1.3},
+    ("finite_size", "exponential"): {"color": "0.35", "ls": "-", "lw": 0.7},
+    ("finite_size", "oscillatory"): {"color": "0.35", "ls": (0, (1, 1.2)), "lw": 0.9},
+    ("existence", "fold"): {"color": "tab:green", "ls": "-", "lw": 1.3},
+}
+BOUNDARY_LABELS = {("stability", "exponential"): "stability boundary, exponential (real λ through 0)",
+                   ("stability", "oscillatory"): "stability boundary, oscillatory (complex pair crossing)",
+                   ("finite_size", "exponential"): "finite-size boundary, exponential",
+                   ("finite_size", "oscillatory"): "finite-size boundary, oscillatory",
+                   ("existence", "fold"): "existence boundary (fold of the branch)"}
+
+
+def draw_boundaries(ax, bnd, *, branch: int, gamma: float, h: float, x: str = "omega") -> dict[tuple, list]:
+    """Draw the traced curves of one panel (a ``boundaries`` table of :mod:`sweep.boundaries`) on ``ax``.
+
+    Each curve is cut into runs of one type, each drawn in its style (``BOUNDARY_STYLES``); codim-2 points:
+    circles where the type changes, squares where a curve meets the band edge. Returns (kind, type) -> lines.
+    """
+    from workers import boundaries as wb
+
+    kinds = {v: k for k, v in wb.KINDS.items()}
+    types = {v: k for k, v in wb.TYPES.items()}
+    out: dict[tuple, list] = {}
+    if bnd is None or bnd.sizes.get("point", 0) == 0:
+        return out
+    m = ((bnd.branch.values == branch) & np.isclose(bnd.gamma.values, gamma, atol=1e-12)
+         & np.isclose(bnd.h.values, h, atol=1e-12))
+    idx = np.flatnonzero(m)
+    if idx.size == 0:
+        return out
+    xs = bnd.omega.values if x == "omega" else bnd.nu.values
+    ys = bnd.c1.values
+    curve, typ, flag = bnd.curve.values, bnd.type.values, bnd.flag.values
+    closed = bnd.closed.values
+    for k in np.unique(curve[idx]):
+        pts = idx[curve[idx] == k]
+        kind = kinds[int(bnd.kind.values[pts[0]])]
+        if closed[k]:
+            pts = np.append(pts, pts[0])
+        start = 0
+        for i in range(1, len(pts) + 1):
+            if i == len(pts) or typ[pts[i]] != typ[pts[start]]:
+                run = pts[start:min(i + 1, len(pts))]
+                key = (kind, types[int(typ[pts[start]])])
+                (line,) = ax.plot(xs[run], ys[run], **BOUNDARY_STYLES.get(key, {"color": "k"}))
+                out.setdefault(key, []).append(line)
+                start = i
+    for code, marker in ((wb.FLAGS["type_change"], "o"), (wb.FLAGS["band_edge"], "s")):
+        sel = idx[flag[idx] == code]
+        if sel.size:
+            out.setdefault(("codim2", marker), []).append(
+                ax.plot(xs[sel], ys[sel], marker, ms=4.5, mfc="w", mec="k", mew=0.9, ls="none")[0])
+    return out
+
+
+def boundary_legend_handles(drawn: list[dict]) -> list:
+    """Legend entries for the (kind, type) styles that appear in any of ``drawn``."""
+    from matplotlib.lines import Line2D
+
+    keys = [k for k in BOUNDARY_STYLES if any(k in d for d in drawn)]
+    handles = [Line2D([], [], label=BOUNDARY_LABELS[k], **BOUNDARY_STYLES[k]) for k in keys]
+    if any(("codim2", "o") in d for d in drawn):
+        handles.append(Line2D([], [], marker="o", ls="none", mfc="w", mec="k", label="type change (codim 2)"))
+    if any(("codim2", "s") in d for d in drawn):
+        handles.append(Line2D([], [], marker="s", ls="none", mfc="w", mec="k", label="meets the band edge"))
+    return handles
 
 
 def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x: str = "omega",
                  norm=None, scale: str = "symlog", tol: float = STABILITY_TOL,
                  threshold: float = LOCALIZATION_THRESHOLD, colorbar: bool = True, legend: bool = True,
-                 title: str | None = None) -> HeatmapDrawn:
+                 title: str | None = None, boundaries=None) -> HeatmapDrawn:
     """max Re lambda over (omega, c1) for one (branch, Gamma, h): the paper's Fig. 5 panel.
 
     Diverging ``RdBu_r`` centred at zero (blue stable, red unstable); the black contour is the stability
@@ -241,7 +316,8 @@ def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x:
     other status); dots hatch instabilities carried by a bulk mode of the finite lattice
     (mode_localization < ``threshold``, PHYSICS.md section 5), slashes delocalized states
     (localization < ``threshold``). The dashed lines are the analytic existence region 0 < nu_s < |c2 - c1|.
-    ``x="nu"`` draws over nu_s = omega - s chi instead of omega.
+    ``x="nu"`` draws over nu_s = omega - s chi instead of omega. ``boundaries``: a traced ``boundaries``
+    table (:func:`sweep.store.open_boundaries`): its curves are drawn instead of the grid contour.
     """
     if ax is None:
         ax = Figure(figsize=(5.0, 4.0), layout="constrained").subplots()
@@ -264,7 +340,10 @@ def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x:
                          shading="flat", rasterized=True)
     stable = stable_mask(values, g, hh, tol) & ok
     unstable = unstable_mask(values, g, hh, tol) & ok
-    if stable.any() and unstable.any() and min(stable.shape) > 1:
+    traced = {}
+    if boundaries is not None:
+        traced = draw_boundaries(ax, boundaries, branch=b, gamma=g, h=hh, x=x)
+    elif stable.any() and unstable.any() and min(stable.shape) > 1:
         ax.contour(xs, c1, np.ma.masked_array(stable.astype(float), mask=~ok), levels=[0.5], colors="k",
                    linewidths=0.8)
     hatched = {
@@ -290,7 +369,7 @@ def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x:
         ax.legend(handles=heatmap_legend_handles(threshold), loc="upper center", bbox_to_anchor=(0.5, -0.14),
                   ncol=2, fontsize=6.5, frameon=False)
     return HeatmapDrawn(ax, sl, xs, values, mesh, status_mesh, layer, stable, hatched,
-                        {"onset": l_on, "band": l_band}, norm)
+                        {"onset": l_on, "band": l_band}, norm, traced)
 
 
 def heatmap_legend_handles(threshold: float = LOCALIZATION_THRESHOLD) -> list[Patch]:
@@ -303,10 +382,12 @@ def heatmap_legend_handles(threshold: float = LOCALIZATION_THRESHOLD) -> list[Pa
 
 
 def heatmap_figure(panels, *, tol: float = STABILITY_TOL, x: str = "omega", labels=None, scale: str = "symlog",
-                   suptitle: str | None = None, note: str | None = SIGN_NOTE) -> tuple[Figure, list[HeatmapDrawn]]:
+                   suptitle: str | None = None, note: str | None = SIGN_NOTE,
+                   boundaries=None) -> tuple[Figure, list[HeatmapDrawn]]:
     """Heatmaps side by side with one shared colour scale centred at zero.
 
-    ``panels`` is a list of (ds, dict(branch=, gamma=, h=)); ``labels`` optional panel letters.
+    ``panels`` is a list of (ds, dict(branch=, gamma=, h=)); ``labels`` optional panel letters;
+    ``boundaries``: a list (one per panel) of traced ``boundaries`` tables (or None: the grid contour).
     """
     slices = [select(ds, **sel) for ds, sel in panels]
     half = 0.0
@@ -319,14 +400,20 @@ def heatmap_figure(panels, *, tol: float = STABILITY_TOL, x: str = "omega", labe
     axes = np.atleast_1d(fig.subplots(1, len(panels), sharey=True))
     drawn = []
     for i, ((ds, sel), ax) in enumerate(zip(panels, axes)):
-        d = plot_heatmap(ds, ax=ax, norm=norm, tol=tol, x=x, colorbar=False, legend=False, **sel)
+        traced = boundaries[i] if boundaries is not None else None
+        d = plot_heatmap(ds, ax=ax, norm=norm, tol=tol, x=x, colorbar=False, legend=False, boundaries=traced, **sel)
         if labels:
             ax.set_title(f"({labels[i]}) " + ax.get_title(), fontsize=9)
         drawn.append(d)
     fig.colorbar(drawn[0].mesh, ax=list(axes), label=f"max Re λ ({scale} scale)", shrink=0.9)
-    fig.legend(handles=heatmap_legend_handles(), loc="outside upper center", ncol=4, fontsize=7, frameon=False)
-    _footer(fig, suptitle, note, f"Black contour: stability boundary (max Re λ = {tol:g}); dashed: the analytic "
-            "existence region 0 < ν_s < |c2 − c1|, ν_s = ω − sχ.")
+    traced = [d.traced for d in drawn if d.traced]
+    fig.legend(handles=heatmap_legend_handles() + boundary_legend_handles(traced), loc="outside upper center",
+               ncol=4, fontsize=7, frameon=False)
+    line = ("Black lines: the traced stability boundaries (max Re λ = 0 solved to Newton tolerance; solid "
+            "exponential, dash-dotted oscillatory)" if boundaries is not None else
+            f"Black contour: stability boundary (max Re λ = {tol:g})")
+    _footer(fig, suptitle, note, f"{line}; thin dashed: the analytic existence region 0 < ν_s < |c2 − c1|, "
+            "ν_s = ω − sχ.")
     return fig, drawn
 
 
