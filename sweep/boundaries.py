@@ -9,7 +9,7 @@ the driver :func:`sweep.runner.run_boundaries`). Layout in the store (docs/bound
   panels without that commit, so a killed tracing resumes and gives the same curves.
 - ``boundaries``: all panels in one tidy table, written by the driver at the end:
   ``xarray.open_zarr(store, group="boundaries")``. Dimension ``point`` (one row per point on a curve:
-  ``curve``, ``branch``, ``gamma``, ``h``, ``kind``, ``omega``, ``c1``, ``nu``, ``imag_lambda``, ``type``,
+  ``curve_index``, ``branch``, ``gamma``, ``h``, ``kind``, ``omega``, ``c1``, ``nu``, ``imag_lambda``, ``type``,
   ``flag``, ``residual``) and dimension ``curve`` (``curve_branch``, ``curve_gamma``, ``curve_h``,
   ``curve_kind``, ``closed``, ``start``, ``end``, ``n_points``, ``seed_omega``, ``seed_c1``). The int8 codes
   carry CF ``flag_values`` / ``flag_meanings``; ``ds[[...point variables...]].to_dataframe()`` is the table.
@@ -36,7 +36,7 @@ UNSTABLE_TOL = 1e-8  # max Re lambda above this: unstable (until the verdict var
 METHOD = ("crossings of max Re lambda = 0 solved on every grid edge whose ends differ (Brent on max Re lambda, "
           "bisection of the class when Gamma = 0), states by Newton from the atlas's grid states, joined by "
           "marching squares, refined on chord bisectors; folds by the Moore-Spence system")
-POINT_VARIABLES = ("curve", "branch", "gamma", "h", "kind", "omega", "c1", "nu", "imag_lambda", "type", "flag",
+POINT_VARIABLES = ("curve_index", "branch", "gamma", "h", "kind", "omega", "c1", "nu", "imag_lambda", "type", "flag",
                    "residual")
 CURVE_VARIABLES = ("curve_branch", "curve_gamma", "curve_h", "curve_kind", "closed", "start", "end", "n_points",
                    "seed_omega", "seed_c1")
@@ -68,7 +68,7 @@ def classes(sl) -> np.ndarray:
 
 def options_doc(*, finite_size: bool = False, existence: bool = True, refine: int = 1) -> dict[str, Any]:
     return {"finite_size": bool(finite_size), "existence": bool(existence), "refine": int(refine),
-            "unstable_tol": UNSTABLE_TOL, "version": 1}
+            "unstable_tol": UNSTABLE_TOL, "version": 2}
 
 
 def options_hash(options: dict[str, Any]) -> str:
@@ -101,7 +101,7 @@ def panel_table(result: wb.PanelResult, panel) -> Any:
     kind_pt = np.repeat(np.array([c.kind for c in curves], dtype=np.int8), n)
     a = {"units": "1"}
     data = {
-        "curve": ("point", idx, {"long_name": "index of the curve (dimension curve)", "units": "1"}),
+        "curve_index": ("point", idx, {"long_name": "index of the curve (dimension curve)", "units": "1"}),
         "branch": ("point", np.full(idx.size, panel.branch, np.int8), {"long_name": "phase-locked branch s", **a}),
         "gamma": ("point", np.full(idx.size, panel.gamma), {"long_name": "damping Gamma", **a}),
         "h": ("point", np.full(idx.size, panel.h), {"long_name": "parametric drive amplitude h", **a}),
@@ -148,7 +148,7 @@ def combine(tables: list, attrs: dict | None = None):
     offset = 0
     for t in tables:
         p = t[list(POINT_VARIABLES)].copy()
-        p["curve"] = p["curve"] + np.int32(offset)
+        p["curve_index"] = p["curve_index"] + np.int32(offset)
         offset += t.sizes.get("curve", 0)
         points.append(p)
         curves.append(t[list(CURVE_VARIABLES)])
@@ -204,7 +204,7 @@ def crossings(ds, bnd, *, branch: int, gamma: float, h: float, c1: float | None 
     along_c1 = c1 is not None
     level = float(c1 if along_c1 else omega)
     coord = bnd.c1.values if along_c1 else bnd.omega.values
-    curve = bnd.curve.values
+    curve = bnd.curve_index.values
     half = 0.25 * (solver.domega if along_c1 else solver.dc1)
 
     def state(w: float, c: float):

@@ -269,7 +269,7 @@ def draw_boundaries(ax, bnd, *, branch: int, gamma: float, h: float, x: str = "o
         return out
     xs = bnd.omega.values if x == "omega" else bnd.nu.values
     ys = bnd.c1.values
-    curve, typ, flag = bnd.curve.values, bnd.type.values, bnd.flag.values
+    curve, typ, flag = bnd.curve_index.values, bnd.type.values, bnd.flag.values
     closed = bnd.closed.values
     for k in np.unique(curve[idx]):
         pts = idx[curve[idx] == k]
