@@ -276,12 +276,13 @@ def fig4(outdir: Path, stores: dict) -> FigureRecord:
 
 
 def _traced(stores: dict, cases) -> list | None:
-    """The traced boundaries (``sweep boundaries``) of the Fig. 5 atlases, one per case, or None if not traced."""
+    """The traced boundaries (``sweep boundaries``) of the Fig. 5 atlases, one per case (None: not traced)."""
     from sweep.store import open_boundaries
 
     tables = {name: open_boundaries(stores[name]) for name in ("paper_fig5_conservative", "paper_fig5_driven")}
-    if any(t is None for t in tables.values()):
+    if all(t is None for t in tables.values()):
         return None
+    # a panel of an atlas that was not traced keeps the grid contour
     return [tables["paper_fig5_conservative" if c["gamma"] == 0 else "paper_fig5_driven"] for c in cases]
 
 

@@ -105,6 +105,8 @@ def test_fig5_draws_the_atlas(quick):
     assert len({id(d.norm) for d in panels}) == 1 and panels[0].norm(0.0) == pytest.approx(0.5)
     # the paper's contrast: branch s = -1 has far more stable states than s = +1
     assert panels[2].stable.sum() > 5 * max(1, panels[1].stable.sum())
+    # the traced boundaries are drawn instead of the grid contour: s = -1 has a stability boundary
+    assert any(k[0] == "stability" for k in panels[2].traced)
 
 
 def test_fig3_draws_the_atlas_lines(quick):
