@@ -714,10 +714,10 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
             result.threads = sum(client.nthreads().values())
             t0 = time.perf_counter()
             futures, submitted = {}, []
-            for p in pending:
+            for i, p in enumerate(pending):  # in plan order (the priority), so that a resumed run is predictable
                 fut = client.submit(run_boundary_unit, loc.for_workers(), p, options, lock.run_id,
                                     key=f"{panel_key(plan, p, ohash)}-{lock.run_id[:8]}",
-                                    pure=False)
+                                    pure=False, priority=len(pending) - i)
                 futures[fut.key] = p
                 submitted.append(fut)
             for fut in as_completed(submitted):
