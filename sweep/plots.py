@@ -412,6 +412,8 @@ def heatmap_figure(panels, *, tol: float = STABILITY_TOL, x: str = "omega", labe
     line = ("Black lines: the traced stability boundaries (max Re λ = 0 solved to Newton tolerance; solid "
             "exponential, dash-dotted oscillatory)" if boundaries is not None else
             f"Black contour: stability boundary (max Re λ = {tol:g})")
+    if boundaries is not None and any(b is None for b in boundaries):
+        line += f"; a panel without traced curves: the grid contour (max Re λ = {tol:g})"
     _footer(fig, suptitle, note, f"{line}; thin dashed: the analytic existence region 0 < ν_s < |c2 − c1|, "
             "ν_s = ω − sχ.")
     return fig, drawn
