@@ -23,7 +23,7 @@ def test_embedded_cluster_workers_are_niced_and_closed(tmp_path):
         from distributed import Client
 
         await cluster.start()
-        async with Client(cluster.scheduler_address, asynchronous=True) as client:
+        async with Client(cluster.scheduler_address, asynchronous=True, security=cluster.security) as client:
             await client.wait_for_workers(2, timeout=60)
             return await client.run(lambda: (os.getpid(), os.getpriority(os.PRIO_PROCESS, 0),
                                               Path("/proc/self/autogroup").read_text()

@@ -11,6 +11,14 @@ concurrent polls fell accordingly. So the service starts the two processes itsel
 - ``python -m distributed.cli.dask_worker ADDRESS --nworkers N --nthreads 1`` (one worker process per
   core by default, BLAS threads 1), at nice ``worker_nice`` so that the API answers first.
 
+The cluster admits only the service. Every connection to the scheduler, the workers and their nannies
+is mutual TLS with a key and a self-signed certificate made in memory at start
+(:meth:`distributed.security.Security.temporary`): the service's client presents them, and a client
+without them (another local user who found the port) is refused at the handshake, so it cannot run
+code on the workers. The two processes get the credentials in their environment (readable only by the
+service's own account and root, unlike a command line), never in a file; :attr:`EmbeddedCluster.security`
+is what a client passes to connect.
+
 Both are in their own session (a Ctrl-C in the service's terminal reaches only the service, which then
 stops them) and, on Linux, get SIGTERM from the kernel when the service dies, even by ``kill -9``
 (``PR_SET_PDEATHSIG``, asked for by the child before it execs), so no orphan keeps computing. The
@@ -61,18 +69,37 @@ os.execv(sys.executable, [sys.executable, "-m", *sys.argv[3:]])
 """
 
 
+def _tls_env(security) -> dict[str, str]:
+    """The dask configuration (as ``DASK_*`` variables) that makes a child use ``security``'s credentials."""
+    env = {"DASK_DISTRIBUTED__COMM__REQUIRE_ENCRYPTION": "True",
+           "DASK_DISTRIBUTED__COMM__TLS__CA_FILE": security.tls_ca_file,
+           "DASK_DISTRIBUTED__COMM__DEFAULT_SCHEME": "tls",
+           # their HTTP servers (plain HTTP, on even with --no-dashboard) answer only /health: the default
+           # routes include the scheduler's /info pages, which fetch the workers' logs for anyone who asks
+           "DASK_DISTRIBUTED__SCHEDULER__HTTP__ROUTES": '["distributed.http.health"]',
+           "DASK_DISTRIBUTED__WORKER__HTTP__ROUTES": '["distributed.http.health"]'}
+    for role in ("scheduler", "worker", "client"):
+        env[f"DASK_DISTRIBUTED__COMM__TLS__{role.upper()}__CERT"] = getattr(security, f"tls_{role}_cert")
+        env[f"DASK_DISTRIBUTED__COMM__TLS__{role.upper()}__KEY"] = getattr(security, f"tls_{role}_key")
+    return env
+
+
 class EmbeddedCluster:
     def __init__(self, directory: Path, workers: int | None = None, *, worker_nice: int = 10):
+        from distributed.security import Security
+
         self.directory = Path(directory)
         self.n_workers = workers or usable_cores()
         self.worker_nice = worker_nice
         self.scheduler: subprocess.Popen | None = None
         self.workers: subprocess.Popen | None = None
         self.scheduler_address: str | None = None
+        self.security = Security.temporary()  # made here, in memory; new for every cluster
 
     def _spawn(self, args: list[str], log_name: str, nice: int) -> subprocess.Popen:
         env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_DISTRIBUTED__")}
         env.update(BLAS_ENV, PYTHONWARNINGS="ignore")
+        env.update(_tls_env(self.security))
         with open(self.directory / log_name, "ab") as log:
             return subprocess.Popen([sys.executable, "-c", _LAUNCH, str(os.getpid()), str(nice), *args],
                                     stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -85,11 +112,12 @@ class EmbeddedCluster:
         long as the service (``PR_SET_PDEATHSIG`` fires when the *thread* that forked a child exits)."""
         import asyncio
 
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(self.directory, 0o700)  # logs and the scheduler file: the service's account only
         sched_file = self.directory / "scheduler.json"
         sched_file.unlink(missing_ok=True)
-        self.scheduler = self._spawn(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
-                                      "--no-dashboard", "--scheduler-file", os.fspath(sched_file)],
+        self.scheduler = self._spawn(["distributed.cli.dask_scheduler", "--protocol", "tls", "--host", "127.0.0.1",
+                                      "--port", "0", "--no-dashboard", "--scheduler-file", os.fspath(sched_file)],
                                      "scheduler.log", 0)
         deadline = time.monotonic() + timeout
         while True:
@@ -105,6 +133,7 @@ class EmbeddedCluster:
             await asyncio.sleep(0.05)
         self.workers = self._spawn(["distributed.cli.dask_worker", self.scheduler_address, "--nworkers",
                                     str(self.n_workers), "--nthreads", "1", "--no-dashboard", "--death-timeout", "60",
+                                    "--protocol", "tls", "--host", "127.0.0.1",
                                     "--local-directory", os.fspath(self.directory / "workers")],
                                    "workers.log", self.worker_nice)
         return self
