@@ -78,8 +78,19 @@ def register(subparsers) -> None:
                    help=f"size of a submitted spec (default {d.max_body_bytes})")
     p.add_argument("--cancel-timeout", type=_positive_float("--cancel-timeout"), default=d.cancel_timeout,
                    help=f"seconds the units in flight of a cancelled campaign may take (default {d.cancel_timeout:g})")
+    p.add_argument("--tls-cert", metavar="FILE", help="serve HTTPS with this certificate (PEM; with --tls-key)")
+    p.add_argument("--tls-key", metavar="FILE", help="the private key of --tls-cert (PEM)")
+    p.add_argument("--behind-tls-proxy", action="store_true",
+                   help="allow a non-loopback --host without --tls-cert: a TLS-terminating proxy is in front")
+    p.add_argument("--max-connections", type=int_at_least("--max-connections", 1), default=d.max_connections,
+                   help=f"open HTTP connections; past it the longest idle one is closed (default {d.max_connections})")
+    p.add_argument("--header-timeout", type=_positive_float("--header-timeout"), default=d.header_timeout,
+                   help=f"seconds a request head (request line and headers) may take to arrive "
+                        f"(default {d.header_timeout:g})")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
+    p.add_argument("--log-max-bytes", type=int_at_least("--log-max-bytes", 1024), default=d.log_max_bytes,
+                   help=f"service.log rotates at this size, 5 old files kept (default {d.log_max_bytes:,})")
     p.set_defaults(func=_serve)
     sub = p.add_subparsers(dest="serve_command", metavar="token")
     t = sub.add_parser("token", help="manage bearer tokens: add | revoke | list")
@@ -136,12 +147,24 @@ def register(subparsers) -> None:
 
 
 # ---------------------------------------------------------------- the service
+def _private_state(state: Path) -> None:
+    """Everything the service keeps (the database holds every spec and the token hashes) is its account's
+    only: umask 077 from now on, the state directory 0700 and what is already in it 0600."""
+    from sweep.service.guard import private_state
+
+    os.umask(0o077)
+    state.mkdir(mode=0o700, parents=True, exist_ok=True)
+    private_state(state, *(state / name for name in ("sweep-service.sqlite", "sweep-service.sqlite-wal",
+                                                     "sweep-service.sqlite-shm", "service.log", "service.lock",
+                                                     "cluster", "cluster/scheduler.json", "atlases")))
+
+
 def _open_db(args):
     from sweep.service.config import check_local
     from sweep.service.db import Database
 
     state = _state_dir(args.state)
-    state.mkdir(parents=True, exist_ok=True)
+    _private_state(state)
     check_local(state)
     return Database(state / "sweep-service.sqlite")
 
@@ -203,16 +226,29 @@ def _serve(args) -> int:
     from sweep.service.config import ServiceConfig, check_local, is_loopback
 
     state = _state_dir(args.state).resolve()
-    state.mkdir(parents=True, exist_ok=True)
+    _private_state(state)
     check_local(state)
     if args.scheduler is None and args.workers == 0:
         raise InputError("`--workers` must be at least 1 for the embedded cluster")
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise InputError("`--tls-cert` and `--tls-key` go together (the certificate and its private key)")
+    for name, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
+        if path is not None and not os.access(path, os.R_OK):
+            raise InputError(f"`{name}`: cannot read {path!r}")
+    if not is_loopback(args.host) and args.tls_cert is None and not args.behind_tls_proxy:
+        raise InputError(f"`--host`: refusing to serve {args.host!r} over plain HTTP (tokens would cross the "
+                         f"network in clear); give `--tls-cert FILE --tls-key FILE`, or `--behind-tls-proxy` if a "
+                         f"TLS-terminating proxy is in front")
     config = ServiceConfig(state_dir=state, host=args.host, port=args.port, scheduler=args.scheduler,
                            workers=args.workers, max_running=args.max_running, user_max_queued=args.user_max_queued,
                            user_max_running=args.user_max_running, max_points=args.max_points,
                            max_cells=args.max_cells, max_body_bytes=args.max_body_bytes,
                            cancel_timeout=args.cancel_timeout,
-                           atlas_root=Path(args.atlas_dir).resolve() if args.atlas_dir else None)
+                           atlas_root=Path(args.atlas_dir).resolve() if args.atlas_dir else None,
+                           max_connections=args.max_connections, header_timeout=args.header_timeout,
+                           tls_cert=Path(args.tls_cert).resolve() if args.tls_cert else None,
+                           tls_key=Path(args.tls_key).resolve() if args.tls_key else None,
+                           behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes)
     db = _open_db(args)
     try:
         has_tokens = db.has_tokens()
@@ -242,18 +278,38 @@ def _serve(args) -> int:
     if not has_tokens:
         logging.getLogger("sweep.service").warning("no token exists: the service is open to local users "
                                                    "(add one with `sweep serve token add USER`)")
-    uvicorn.run(create_app(config), host=args.host, port=args.port, workers=1, log_level=args.log_level,
-                timeout_graceful_shutdown=5, log_config=None, lifespan="on", access_log=args.access_log)
+    from sweep.service.guard import Guard, Limits, guarded_protocol, raise_fd_limit
+
+    # the connection cap must stay under the open-file limit, with room for the database, the atlases, the
+    # dask client's sockets
+    fds = raise_fd_limit()
+    max_connections = max(1, min(config.max_connections, fds - 256))
+    limits = Limits(header_timeout=config.header_timeout, max_header_bytes=config.max_header_bytes,
+                    max_request_line=config.max_request_line, max_connections=max_connections)
+    app = create_app(config)
+
+    def open_mode() -> bool:
+        return not app.state.db.has_tokens(ever=True)
+
+    tls = {"ssl_certfile": os.fspath(config.tls_cert), "ssl_keyfile": os.fspath(config.tls_key)} \
+        if config.tls_cert else {}
+    uvicorn.run(Guard(app, args.host, args.port, open_mode), host=args.host, port=args.port, workers=1,
+                log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None, lifespan="on",
+                access_log=args.access_log, http=guarded_protocol(limits), timeout_keep_alive=config.keep_alive_timeout,
+                server_header=False, **tls)
     return 0
 
 
 def _logging(config, level: str) -> None:
     import distributed  # noqa: F401 (its import configures its loggers; quieten them after it)
-    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    from sweep.service.guard import log_handler, short_formatter
+
     root = logging.getLogger()
     root.setLevel(level.upper())
-    for handler in (logging.StreamHandler(sys.stderr), logging.FileHandler(config.log_path)):
-        handler.setFormatter(fmt)
+    stderr = logging.StreamHandler(sys.stderr)
+    stderr.setFormatter(short_formatter())
+    for handler in (stderr, log_handler(config.log_path, config.log_max_bytes)):  # rotated, mode 0600
         root.addHandler(handler)
     for noisy in ("distributed", "tornado", "bokeh"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

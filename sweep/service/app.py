@@ -40,6 +40,7 @@ from sweep.service.auth import AuthError, User, authenticate
 from sweep.service.config import ServiceConfig
 from sweep.service.db import ACTIVE, TERMINAL, Database
 from sweep.service.dispatcher import Dispatcher, fair_order
+from sweep.service.guard import one_line
 from sweep.spec import CampaignSpec, canonical_json, estimate_size, parse_spec, spec_hash
 
 __all__ = ["create_app", "ProblemError", "API_PREFIX"]
@@ -243,14 +244,17 @@ def create_app(config: ServiceConfig) -> FastAPI:
         # the collector's reach, a full collection no longer walks it (gen-2 pauses of 100-140 ms before)
         gc.collect()
         gc.freeze()
-        log.info("serving on http://%s:%d%s (state %s)", config.host, config.port, API_PREFIX, config.state_dir)
+        log.info("serving on %s://%s:%d%s (state %s)", "https" if config.tls_cert else "http", config.host,
+                 config.port, API_PREFIX, config.state_dir)
         try:
             yield
         finally:
             await dispatcher.stop()
             db.close()
 
-    app = FastAPI(title="sweep service", version="1", lifespan=lifespan,
+    # no /docs or /redoc: their pages load JavaScript from a public CDN (unreachable offline, and code from
+    # outside on the service's origin); the schema stays at /openapi.json for any OpenAPI viewer
+    app = FastAPI(title="sweep service", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Submitted stability-atlas campaigns: a queue over the sweep campaign engine.")
 
     def db() -> Database:
@@ -278,7 +282,9 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     @app.exception_handler(Exception)
     async def _server_error(request: Request, exc: Exception):
-        log.exception("internal error on %s %s", request.method, request.url.path)
+        # one line: a request can trigger this at will, and a traceback (thousands of lines for a
+        # RecursionError) per request would flood the log
+        log.error("internal error on %s %s: %s", request.method, request.url.path[:200], one_line(exc))
         return _problem(request, 500, "Internal server error", f"{type(exc).__name__}", "internal-error")
 
     def visible(cid: str, user: User) -> dict[str, Any]:
@@ -600,21 +606,38 @@ def create_app(config: ServiceConfig) -> FastAPI:
         return m.Queue(running=[entry(r) for r in running], queued=[entry(r, i) for i, r in enumerate(order)],
                        caps=caps, scheduler_connected=dispatcher().connected)
 
-    @router.get("/health", response_model=m.Health, summary="service and scheduler health (no token needed)")
-    async def health() -> m.Health:
+    def _token_user(request: Request) -> User | None:
+        """The user of a valid token in the request, if there is one (the routes that need none)."""
+        if not request.headers.get("authorization"):
+            return None
+        try:
+            return authenticate(db(), request.headers.get("authorization"))
+        except AuthError:
+            return None
+
+    @router.get("/health", response_model=m.Health, summary="service and scheduler health (no token needed; the "
+                "scheduler's address only with an admin's token)")
+    async def health(request: Request) -> m.Health:
         d = dispatcher()
         if not d.connected and d.health["lost_since"] is None:  # seen lost before the client task noticed
             d.health["lost_since"] = time.time()
         h = dict(d.health)
         h["lost_since"] = _dt(h["lost_since"])
         h["connected"] = d.connected
+        user = _token_user(request)
+        if user is None or not user.admin:
+            h["address"] = None
         counts = {r["state"]: r["n"] for r in db().query("SELECT state, COUNT(*) AS n FROM campaigns GROUP BY state")}
         return m.Health(status="ok" if h["connected"] else "degraded", scheduler=m.SchedulerHealth(**h),
                         database="ok", campaigns=counts)
 
-    @router.get("/version", response_model=m.Version, summary="versions (no token needed)")
-    async def version() -> m.Version:
-        return _version()
+    @router.get("/version", response_model=m.Version, summary="versions (no token needed; the Python and package "
+                "versions only with a token)")
+    async def version(request: Request) -> m.Version:
+        full = _version()
+        if _token_user(request) is None:
+            return m.Version(sweep=full.sweep, api=full.api, python=None, packages={})
+        return full
 
     def poll_lookup(cid: str, authorization: str | None) -> bytes | None:
         if "db" not in db_holder:

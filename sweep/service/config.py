@@ -33,6 +33,17 @@ class ServiceConfig:
     retry_after: int = 30  # seconds, in the Retry-After of a 429
     heartbeat: float = 2.0  # seconds between scheduler heartbeats
     worker_nice: int = 10  # niceness of the embedded cluster's workers (they share the cores with the API)
+    # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
+    # in max_header_bytes; past max_connections the longest-idle connection is closed
+    header_timeout: float = 10.0
+    keep_alive_timeout: int = 5  # seconds an idle keep-alive connection stays open after a response
+    max_header_bytes: int = 32 * 1024
+    max_request_line: int = 8 * 1024
+    max_connections: int = 512
+    tls_cert: Path | None = None  # serve HTTPS with this certificate (PEM) and key
+    tls_key: Path | None = None
+    log_max_bytes: int = 10 * 1024 * 1024  # service.log rotates at this size (5 old files kept)
+    behind_tls_proxy: bool = False  # a non-loopback bind without tls_cert: a TLS-terminating proxy is in front
 
     @property
     def db_path(self) -> Path:

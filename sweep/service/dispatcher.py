@@ -35,6 +35,7 @@ from typing import Any
 from sweep.service.config import ServiceConfig
 from sweep.service.db import TERMINAL, Database
 from sweep.service.engine import RunOutcome, drive
+from sweep.service.guard import public_message
 from sweep.spec import parse_spec
 
 __all__ = ["Dispatcher", "fair_order"]
@@ -170,8 +171,9 @@ class Dispatcher:
                 await self.cluster.start()
         address = self.config.scheduler or self.cluster.scheduler_address
         self.health["address"] = address
-        self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False),
-                                             15)
+        security = self.cluster.security if self.cluster is not None else None  # the embedded one's TLS
+        self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False,
+                                                    security=security), 15)
         if self.cluster is not None:  # our own workers: they come up with the scheduler
             await self.client.wait_for_workers(self.cluster.n_workers, timeout=60)
         await self._heartbeat()
@@ -278,8 +280,10 @@ class Dispatcher:
             outcome = None if error is not None else run.task.result()
         if error is not None:
             log.error("campaign %s: run failed: %s: %s", cid, type(error).__name__, error)
-            self._set_state(cid, "failed", {"reason": f"{type(error).__name__}: {error}"[:500]},
-                            message=f"{type(error).__name__}: {error}"[:500], cancel_requested=0)
+            # users see no server paths, pids or host names (the log above has them)
+            public = public_message(f"{type(error).__name__}: {error}", self.config.atlas_dir,
+                                    self.config.state_dir)[:500]
+            self._set_state(cid, "failed", {"reason": public}, message=public, cancel_requested=0)
         elif outcome.kind == "complete":
             self._set_state(cid, "succeeded", {"units_computed": outcome.units_computed}, cancel_requested=0)
         elif outcome.kind == "stopped" or cancelling:

@@ -121,8 +121,8 @@ class Health(BaseModel):
 class Version(BaseModel):
     sweep: str
     api: str
-    python: str
-    packages: dict[str, str]
+    python: str | None = None  # with a token only
+    packages: dict[str, str]  # with a token only (empty without)
 
 
 class SummaryRow(BaseModel):

@@ -1,0 +1,351 @@
+"""The service's perimeter: what a request meets before any route, and what the service keeps to itself.
+
+- :func:`guarded_protocol`: the HTTP protocol (uvicorn's httptools one) with the limits uvicorn lacks.
+  A request head (request line and headers) must arrive whole within ``header_timeout`` seconds of the
+  connection or of the previous response, and fit in ``max_header_bytes`` (else 431 and a close) with a
+  request line of at most ``max_request_line`` bytes (414); a connection idle past that is closed (408
+  if it had sent part of a head). Past ``max_connections`` open connections, the one that has waited
+  longest for a request head is closed to make room, and a new one is refused (503, close) only when
+  every connection is in a request. uvicorn itself only times out a keep-alive connection after a
+  response, has no limit on the head with httptools, and its ``limit_concurrency`` answers 503 only to
+  a connection that sends a request: idle sockets were never closed.
+- :class:`Guard`: an ASGI wrapper around the application. While the service is open (no token was ever
+  added) it refuses a ``Host`` that is not the bound address (DNS rebinding: a web page whose name
+  resolves to 127.0.0.1) and a cross-site ``Origin`` on requests that change something (a web page
+  posting to the loopback port). Always, a body must say it is JSON or TOML (``Content-Type``), which a
+  page cannot send across origins without the browser asking first. An exception that escapes the
+  application is logged as one line (never a traceback a user can trigger at will).
+- :func:`public_message`: a failure message without the server's absolute paths, pids and host name.
+- :func:`private_state`: the state directory and its files readable by the service's account only.
+- :func:`log_handler`: ``service.log``, rotated, private, with tracebacks cut short.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import logging.handlers
+import os
+import re
+import socket
+import time
+import traceback
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Limits", "guarded_protocol", "Guard", "public_message", "private_state", "log_handler",
+           "raise_fd_limit", "BODY_TYPES"]
+
+log = logging.getLogger("sweep.service")
+
+# the media types a body may have (the spec as JSON or TOML; PATCH takes JSON)
+BODY_TYPES = ("application/json", "application/toml", "text/toml", "text/x-toml")
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+class Limits:
+    """The front door's limits (see the module docstring); defaults in :class:`sweep.service.config.ServiceConfig`."""
+
+    def __init__(self, header_timeout: float = 10.0, max_header_bytes: int = 32 * 1024,
+                 max_request_line: int = 8 * 1024, max_connections: int = 512):
+        self.header_timeout = header_timeout
+        self.max_header_bytes = max_header_bytes
+        self.max_request_line = max_request_line
+        self.max_connections = max_connections
+
+
+def _raw_response(status: int, reason: str, detail: str) -> bytes:
+    body = json.dumps({"type": f"https://sweep.invalid/problems/{reason.lower().replace(' ', '-')}",
+                       "title": reason, "status": status, "detail": detail}).encode()
+    return (f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/problem+json\r\n"
+            f"content-length: {len(body)}\r\nconnection: close\r\n\r\n").encode() + body
+
+
+def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
+    """uvicorn's httptools protocol with ``limits`` (a class for ``uvicorn.run(http=...)``)."""
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    # connections waiting for a request head, oldest first (one event loop: no lock needed)
+    waiting: OrderedDict[Any, float] = OrderedDict()
+
+    class GuardedHttpToolsProtocol(HttpToolsProtocol):
+        _head_timer = None
+        _head_bytes = 0
+        _too_big: tuple[int, str, str] | None = None
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            if len(self.connections) > limits.max_connections:
+                victim = next(iter(waiting), None)
+                if victim is None:  # every other connection is in a request: refuse this one
+                    transport.write(_raw_response(503, "Service Unavailable",
+                                                  f"over {limits.max_connections} open connections"))
+                    transport.close()
+                    self.connections.discard(self)
+                    return
+                victim._close_waiting()
+            self._await_head()
+
+        def _await_head(self) -> None:
+            self._head_bytes = 0
+            waiting[self] = time.monotonic()
+            self._head_timer = self.loop.call_later(limits.header_timeout, self._head_timeout)
+
+        def _head_done(self) -> None:
+            waiting.pop(self, None)
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _close_waiting(self) -> None:
+            self._head_done()
+            if not self.transport.is_closing():
+                self.transport.close()
+
+        def _head_timeout(self) -> None:
+            self._head_timer = None
+            waiting.pop(self, None)
+            if self.transport.is_closing():
+                return
+            if self._head_bytes:
+                self.transport.write(_raw_response(408, "Request Timeout", f"the request head did not arrive "
+                                                                           f"within {limits.header_timeout:g} s"))
+            self.transport.close()
+
+        def _refuse(self, status: int, reason: str, detail: str) -> None:
+            self._head_done()
+            self.transport.write(_raw_response(status, reason, detail))
+            self.transport.close()
+
+        def data_received(self, data: bytes) -> None:
+            if self._head_timer is None and self._too_big is None:
+                super().data_received(data)
+                return
+            self._head_bytes += len(data)
+            super().data_received(data)
+            if self.transport.is_closing():
+                return
+            if self._too_big is None and self._head_timer is not None:  # still in the head: too long already?
+                self._too_big = self._over(len(getattr(self, "url", b"")), self._head_bytes)
+            if self._too_big is not None:
+                self._refuse(*self._too_big)
+
+        @staticmethod
+        def _over(line: int, head: int) -> tuple[int, str, str] | None:
+            if line > limits.max_request_line:
+                return 414, "URI Too Long", f"the request line is over {limits.max_request_line} bytes"
+            if head > limits.max_header_bytes:
+                return 431, "Request Header Fields Too Large", f"the request head is over " \
+                                                               f"{limits.max_header_bytes} bytes"
+            return None
+
+        def on_headers_complete(self) -> None:
+            self._head_done()
+            # a head that arrived in one read: measured here (the request never reaches the application)
+            head = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
+            self._too_big = self._over(len(self.url), head)
+            if self._too_big is None:
+                super().on_headers_complete()
+
+        def on_body(self, body: bytes) -> None:
+            if self._too_big is None:
+                super().on_body(body)
+
+        def on_message_complete(self) -> None:
+            if self._too_big is None:
+                super().on_message_complete()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing() and not self.pipeline and self._head_timer is None:
+                self._await_head()
+
+        def connection_lost(self, exc) -> None:
+            self._head_done()
+            super().connection_lost(exc)
+
+    return GuardedHttpToolsProtocol
+
+
+def raise_fd_limit(target: int = 65536) -> int:
+    """Raise the soft limit on open files towards the hard one (at most ``target``); returns the soft limit."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = min(target, hard) if hard != resource.RLIM_INFINITY else target
+    if want > soft:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+            soft = want
+        except (ValueError, OSError):
+            pass
+    return soft
+
+
+# ---------------------------------------------------------------- the ASGI wrapper
+def _split_host(value: str) -> tuple[str, int | None]:
+    value = value.strip().lower()
+    if value.startswith("["):  # [::1]:8750
+        host, _, rest = value[1:].partition("]")
+        port = rest[1:] if rest.startswith(":") else ""
+    else:
+        host, _, port = value.rpartition(":") if value.count(":") == 1 else (value, "", "")
+    if port and not port.isdigit():
+        return host, -1
+    return host, int(port) if port else None
+
+
+class Guard:
+    """The ASGI application seen by the server: checks, then ``app`` (see the module docstring).
+
+    ``open_mode()`` says whether the service is open (no token ever added); ``host``/``port`` are the
+    bound address.
+    """
+
+    def __init__(self, app, host: str, port: int, open_mode: Callable[[], bool]):
+        self.app, self.port, self._open_mode, self._closed = app, port, open_mode, False
+        self.hosts = {"127.0.0.1", "localhost", "::1", host.lower().strip("[]")}
+
+    def open_mode(self) -> bool:
+        if self._closed:
+            return False
+        try:
+            is_open = self._open_mode()
+        except Exception:  # before the database is open (start-up): treat as open, the strict case
+            return True
+        self._closed = not is_open  # once a token was added the service never becomes open again
+        return is_open
+
+    def host_ok(self, value: str | None) -> bool:
+        if not value:
+            return False
+        host, port = _split_host(value)
+        return host in self.hosts and (port is None or not self.port or port == self.port)
+
+    def origin_ok(self, value: str) -> bool:
+        scheme, sep, rest = value.partition("://")
+        return bool(sep) and scheme in ("http", "https") and self.host_ok(rest)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers: dict[bytes, bytes] = {}
+        for k, v in scope["headers"]:
+            headers.setdefault(k, v)
+        method = scope["method"]
+        problem = None
+        if self.open_mode():
+            host = headers.get(b"host", b"").decode("latin-1")
+            if not self.host_ok(host):
+                problem = (421, "Misdirected request", f"`Host` {host[:100]!r} is not this service's address (while "
+                           f"no token exists the service answers only to its loopback address)")
+            elif method not in SAFE_METHODS:
+                origin = headers.get(b"origin")
+                site = headers.get(b"sec-fetch-site", b"").decode("latin-1")
+                if (origin is not None and not self.origin_ok(origin.decode("latin-1"))) or \
+                        site in ("cross-site", "same-site"):
+                    problem = (403, "Forbidden", "a cross-site request to an open service (no token exists)")
+        if problem is None:
+            length = headers.get(b"content-length")
+            has_body = b"transfer-encoding" in headers or (length is not None and length.strip() not in (b"", b"0"))
+            kind = headers.get(b"content-type", b"").decode("latin-1").split(";")[0].strip().lower()
+            if has_body and not (kind in BODY_TYPES or (kind.startswith("application/") and kind.endswith("+json"))):
+                problem = (415, "Unsupported media type", f"a body must be sent as application/json or "
+                           f"application/toml (got {kind[:100] or 'no Content-Type'!r})")
+        if problem is not None:
+            await self._answer(scope, send, *problem)
+            return
+        started = False
+
+        async def tracked(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracked)
+        except Exception as exc:
+            log.error("error on %s %s: %s", method, scope.get("path", "")[:200], one_line(exc))
+            if not started:
+                await self._answer(scope, send, 500, "Internal server error", type(exc).__name__)
+
+    @staticmethod
+    async def _answer(scope, send, status: int, title: str, detail: str) -> None:
+        body = json.dumps({"type": f"https://sweep.invalid/problems/{title.lower().replace(' ', '-')}",
+                           "title": title, "status": status, "detail": detail,
+                           "instance": scope.get("path", "")[:200]}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/problem+json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """``Type: message`` on one line, cut at ``limit`` characters."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+# ---------------------------------------------------------------- messages users see
+_PID = re.compile(r"\b(process|pid)[ =:#]*\d+\b", re.IGNORECASE)
+_HOST = re.compile(r"\bon host \S+")
+_ABSPATH = re.compile(r"(?<![\w.:/])(?:file://)?/(?:[^\s'\"/:,;()]+/)+([^\s'\"/:,;()]+)")
+
+
+def public_message(text: str | None, *roots: str | os.PathLike) -> str | None:
+    """``text`` without absolute server paths (an atlas keeps its own name), pids and the host name."""
+    if text is None:
+        return None
+    for root in sorted((os.fspath(r) for r in roots if r), key=len, reverse=True):
+        text = text.replace(root.rstrip("/") + "/", "")
+    text = _ABSPATH.sub(lambda m: m.group(1), text)
+    text = _HOST.sub("on a host", text)
+    text = _PID.sub(lambda m: "a process" if m.group(1).lower() == "process" else "pid", text)
+    host = socket.gethostname()
+    if len(host) > 2:
+        text = text.replace(host, "<host>")
+    return text
+
+
+# ---------------------------------------------------------------- files
+def private_state(state_dir: Path, *paths: Path) -> None:
+    """Files the service makes from now on readable by its account only (umask 077); ``state_dir`` and
+    ``paths`` (directories 0700, files 0600) made so if they exist."""
+    os.umask(0o077)
+    for p in (state_dir, *paths):
+        try:
+            os.chmod(p, 0o700 if p.is_dir() else 0o600)
+        except FileNotFoundError:
+            pass
+
+
+class _ShortTracebacks(logging.Formatter):
+    """A formatter that keeps the last ``frames`` lines of a traceback (a RecursionError's is thousands)."""
+
+    def __init__(self, fmt: str, lines: int = 30):
+        super().__init__(fmt)
+        self.lines = lines
+
+    def formatException(self, ei) -> str:  # noqa: N802 (logging's name)
+        out = traceback.format_exception(*ei)
+        text = "".join(out).rstrip("\n").splitlines()
+        if len(text) > self.lines:
+            text = [text[0], f"  ... {len(text) - self.lines} lines cut ...", *text[-self.lines + 1:]]
+        return "\n".join(text)
+
+
+def log_handler(path: Path, max_bytes: int = 10 * 1024 * 1024, backups: int = 5) -> logging.Handler:
+    """``service.log``: rotated at ``max_bytes`` (``backups`` old files kept), mode 0600, short tracebacks."""
+    handler = logging.handlers.RotatingFileHandler(path, maxBytes=max_bytes, backupCount=backups)
+    os.chmod(path, 0o600)
+    handler.setFormatter(_ShortTracebacks("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    return handler
+
+
+def short_formatter() -> logging.Formatter:
+    return _ShortTracebacks("%(asctime)s %(levelname)s %(name)s: %(message)s")
