@@ -47,9 +47,11 @@ def open_svc(tmp_path_factory):
     svc = Service(tmp_path_factory.mktemp("perimeter") / "state", "--workers", "1", "--header-timeout",
                   str(HEADER_TIMEOUT), "--max-connections", str(MAX_CONNECTIONS), "--access-log",
                   "--log-max-bytes", "20000")
-    svc.start(timeout=240)
-    yield svc
-    svc.stop()
+    try:
+        svc.start(timeout=240)
+        yield svc
+    finally:
+        svc.stop()
 
 
 def _raw(port: int, data: bytes = b"", timeout: float = 30) -> socket.socket:

@@ -131,8 +131,10 @@ class EmbeddedCluster:
                 self.close()
                 raise ClusterError(f"the embedded dask scheduler did not start in {timeout:g} s")
             await asyncio.sleep(0.05)
+        # --death-timeout also bounds how long a nanny waits for its worker process to start (spawn, imports,
+        # the TLS handshake with the scheduler): on a loaded machine at nice 10 that took over 60 s
         self.workers = self._spawn(["distributed.cli.dask_worker", self.scheduler_address, "--nworkers",
-                                    str(self.n_workers), "--nthreads", "1", "--no-dashboard", "--death-timeout", "60",
+                                    str(self.n_workers), "--nthreads", "1", "--no-dashboard", "--death-timeout", "180",
                                     "--protocol", "tls", "--host", "127.0.0.1",
                                     "--local-directory", os.fspath(self.directory / "workers")],
                                    "workers.log", self.worker_nice)

@@ -35,7 +35,7 @@ class ServiceConfig:
     worker_nice: int = 10  # niceness of the embedded cluster's workers (they share the cores with the API)
     # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
     # in max_header_bytes; past max_connections the longest-idle connection is closed
-    header_timeout: float = 10.0
+    header_timeout: float = 20.0
     keep_alive_timeout: int = 5  # seconds an idle keep-alive connection stays open after a response
     max_header_bytes: int = 32 * 1024
     max_request_line: int = 8 * 1024

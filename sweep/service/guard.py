@@ -49,7 +49,7 @@ SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 class Limits:
     """The front door's limits (see the module docstring); defaults in :class:`sweep.service.config.ServiceConfig`."""
 
-    def __init__(self, header_timeout: float = 10.0, max_header_bytes: int = 32 * 1024,
+    def __init__(self, header_timeout: float = 20.0, max_header_bytes: int = 32 * 1024,
                  max_request_line: int = 8 * 1024, max_connections: int = 512):
         self.header_timeout = header_timeout
         self.max_header_bytes = max_header_bytes

@@ -1,0 +1,208 @@
+"""One user abuses the service, another uses it: p99 of `/health` and of the other user's campaign progress,
+quiet and under abuse.
+
+    python tests/benchmarks/bench_abuse.py [--seconds 20] [--summaries 6] [--streams 100] [--idle 300]
+
+One `sweep serve` (embedded cluster, 2 worker processes) on 127.0.0.1 in a temporary state directory,
+two tokens. ``mallory`` first computes a campaign of many (branch, gamma, h) rows (a costly `/summary`).
+Then ``bob`` submits a campaign and a probe reads `GET /v1/health` and bob's `GET /v1/campaigns/{id}`
+one after the other for ``--seconds`` (quiet), then for ``--seconds`` more while a separate process,
+as mallory: runs ``--summaries`` concurrent loops of `GET /summary` on her campaign, holds ``--streams``
+event streams open (`Accept: text/event-stream`; re-opened when the server ends one), and holds
+``--idle`` idle TCP connections (re-opened when the server closes one). Everything is bounded: the
+counts above, the two phases, and a 600 s overall limit. Loopback only.
+
+Prints one JSON object: p50/p99 of each probe in each phase, the ratios abused/quiet (target: p99
+within 2x), and what the abuser got (summaries answered, streams refused, idle connections the server
+closed). The caps on summaries and streams per user belong to the service; this script only measures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.fspath(Path(__file__).resolve().parents[2]))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tests.test_service_support import Service, add_token, tiny_spec, wait_state  # noqa: E402
+
+LIMIT = 600.0  # seconds, the whole script
+
+
+def summary_spec() -> dict:
+    """Many summary rows, little computing: 2 branches x 5 gamma x 20 h, one c1 and 2 omega each."""
+    spec = tiny_spec(cells=8, omega={"start": 0.1, "stop": 0.3, "num": 2}, c1=[0.4],
+                     h={"start": 0.02, "stop": 0.2, "num": 20}, gamma={"start": 0.02, "stop": 0.06, "num": 5})
+    spec["run"]["c1_per_unit"] = 1
+    return spec
+
+
+def victim_spec() -> dict:
+    spec = tiny_spec(cells=12, c1={"start": 0.1, "stop": 0.9, "num": 96}, omega={"start": -0.1, "stop": 0.6,
+                                                                               "num": 40})
+    spec["run"]["c1_per_unit"] = 2
+    return spec
+
+
+def _abuse(port: int, token: str, cid: str, summaries: int, streams: int, idle: int, seconds: float,
+           ready, out) -> None:
+    async def main():
+        deadline = time.monotonic() + seconds
+        stats = {"summaries_answered": 0, "summary_status": {}, "streams_opened": 0, "streams_refused": 0,
+                 "idle_closed_by_server": 0, "idle_open_at_end": 0}
+        auth = {"Authorization": f"Bearer {token}"}
+
+        async def summary_loop(client: httpx.AsyncClient):
+            while time.monotonic() < deadline:
+                try:
+                    r = await client.get(f"/campaigns/{cid}/summary", timeout=max(deadline - time.monotonic(), 0.1))
+                    stats["summary_status"][r.status_code] = stats["summary_status"].get(r.status_code, 0) + 1
+                    if r.status_code == 200:
+                        stats["summaries_answered"] += 1
+                    else:
+                        await asyncio.sleep(0.2)
+                except httpx.HTTPError:
+                    await asyncio.sleep(0.2)
+
+        async def stream_holder():
+            request = (f"GET /v1/campaigns/{cid}/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                       f"Authorization: Bearer {token}\r\nAccept: text/event-stream\r\n\r\n").encode()
+            while time.monotonic() < deadline:
+                try:
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                except OSError:
+                    stats["streams_refused"] += 1
+                    await asyncio.sleep(0.5)
+                    continue
+                writer.write(request)
+                try:
+                    head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), max(deadline - time.monotonic(), .1))
+                    if b" 200 " not in head.split(b"\r\n", 1)[0]:
+                        stats["streams_refused"] += 1
+                        await asyncio.sleep(0.5)
+                    else:
+                        stats["streams_opened"] += 1
+                        while time.monotonic() < deadline:  # read (and drop) until the server ends it
+                            chunk = await asyncio.wait_for(reader.read(65536), max(deadline - time.monotonic(), .1))
+                            if not chunk:
+                                break
+                except (OSError, TimeoutError, asyncio.IncompleteReadError):
+                    pass
+                finally:
+                    writer.close()
+
+        async def idle_holder():
+            while time.monotonic() < deadline:
+                try:
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                except OSError:
+                    await asyncio.sleep(0.5)
+                    continue
+                try:
+                    if not await asyncio.wait_for(reader.read(1), max(deadline - time.monotonic(), 0.1)):
+                        stats["idle_closed_by_server"] += 1
+                except (OSError, TimeoutError):
+                    stats["idle_open_at_end"] += 1
+                finally:
+                    writer.close()
+
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}/v1", headers=auth,
+                                     limits=httpx.Limits(max_connections=summaries)) as client:
+            ready.set()
+            await asyncio.gather(*(summary_loop(client) for _ in range(summaries)),
+                                 *(stream_holder() for _ in range(streams)), *(idle_holder() for _ in range(idle)))
+        out.put(stats)
+
+    asyncio.run(main())
+
+
+def probe(svc: Service, token: str, cid: str, seconds: float) -> dict[str, np.ndarray]:
+    """`/health` and bob's campaign, alternately, for ``seconds``; latencies in ms."""
+    lat: dict[str, list[float]] = {"health": [], "progress": []}
+    deadline = time.monotonic() + seconds
+    with svc.client(token, timeout=60) as c:
+        while time.monotonic() < deadline:
+            for name, path in (("health", "/health"), ("progress", f"/campaigns/{cid}")):
+                t = time.perf_counter()
+                r = c.get(path)
+                lat[name].append((time.perf_counter() - t) * 1000)
+                r.raise_for_status()
+            time.sleep(0.02)
+    return {k: np.asarray(v) for k, v in lat.items()}
+
+
+def _stats(a: np.ndarray) -> dict[str, float]:
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    ap.add_argument("--summaries", type=int, default=6)
+    ap.add_argument("--streams", type=int, default=100)
+    ap.add_argument("--idle", type=int, default=300)
+    args = ap.parse_args()
+    if args.summaries + args.streams + args.idle > 2000 or args.seconds > 120:
+        raise SystemExit("bounded: at most 2000 connections and 120 s per phase")
+    t_start = time.monotonic()
+    with tempfile.TemporaryDirectory() as tmp:
+        state = Path(tmp) / "state"
+        mallory, bob = add_token(state, "mallory"), add_token(state, "bob")
+        svc = Service(state, "--workers", "2", "--max-running", "2")
+        try:
+            svc.start(timeout=240)
+            with svc.client(mallory) as m:
+                r = m.post("/campaigns", json=summary_spec())
+                r.raise_for_status()
+                target = r.json()["id"]
+                wait_state(m, target, "succeeded", timeout=LIMIT / 2)
+                t = time.perf_counter()
+                rows = len(m.get(f"/campaigns/{target}/summary", timeout=120).json()["rows"])
+                one_summary_ms = (time.perf_counter() - t) * 1000
+            with svc.client(bob) as b:
+                r = b.post("/campaigns", json=victim_spec())
+                r.raise_for_status()
+                cid = r.json()["id"]
+            quiet = probe(svc, bob, cid, args.seconds)
+            ctx = mp.get_context("spawn")
+            ready, out = ctx.Event(), ctx.Queue()
+            proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, args.summaries, args.streams,
+                                                    args.idle, args.seconds + 5, ready, out))
+            proc.start()
+            if not ready.wait(60):
+                raise RuntimeError("the abuser did not start")
+            time.sleep(2)  # let it open its connections
+            abused = probe(svc, bob, cid, args.seconds)
+            abuse_stats = out.get(timeout=120)
+            proc.join(timeout=30)
+            with svc.client(bob) as b:
+                state_of_victim = b.get(f"/campaigns/{cid}").json()["state"]
+        finally:
+            svc.stop()
+        if time.monotonic() - t_start > LIMIT:
+            print(f"warning: the run took {time.monotonic() - t_start:.0f} s (limit {LIMIT:.0f})", file=sys.stderr)
+    result = {"summary_rows": rows, "one_summary_ms": one_summary_ms, "victim_state_at_end": state_of_victim}
+    for name in ("health", "progress"):
+        q, a = _stats(quiet[name]), _stats(abused[name])
+        result[name] = {"quiet": q, "abused": a, "p99_ratio": a["p99_ms"] / q["p99_ms"],
+                        "p50_ratio": a["p50_ms"] / q["p50_ms"]}
+    result["abuser"] = abuse_stats
+    result["target_p99_ratio"] = 2.0
+    result["within_target"] = all(result[n]["p99_ratio"] <= 2.0 for n in ("health", "progress"))
+    result["load_average"] = os.getloadavg()
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
