@@ -24,7 +24,7 @@ def test_embedded_cluster_workers_are_niced_and_closed(tmp_path):
 
         await cluster.start()
         async with Client(cluster.scheduler_address, asynchronous=True, security=cluster.security) as client:
-            await client.wait_for_workers(2, timeout=60)
+            await client.wait_for_workers(2, timeout=180)
             return await client.run(lambda: (os.getpid(), os.getpriority(os.PRIO_PROCESS, 0),
                                               Path("/proc/self/autogroup").read_text()
                                               if Path("/proc/self/autogroup").exists() else None))

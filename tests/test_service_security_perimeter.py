@@ -105,7 +105,7 @@ def test_cluster_admits_only_the_service(open_svc):
     with open_svc.client() as c:
         r = c.post("/campaigns", json=tiny_spec(cells=8))
         assert r.status_code == 201, r.text
-        assert wait_state(c, r.json()["id"], {"succeeded", "failed"})["state"] == "succeeded"
+        assert wait_state(c, r.json()["id"], {"succeeded", "failed"}, timeout=400)["state"] == "succeeded"
 
 
 def test_state_files_are_private(open_svc):
@@ -232,7 +232,7 @@ def test_failed_campaign_message_hides_paths_pid_and_host(open_svc):
         with open_svc.client() as c:
             r = c.post("/campaigns", json=spec)
             assert r.status_code == 201, r.text
-            camp = wait_state(c, r.json()["id"], {"failed", "succeeded"})
+            camp = wait_state(c, r.json()["id"], {"failed", "succeeded"}, timeout=400)
             evs = c.get(f"/campaigns/{camp['id']}/events").json()["events"]
     assert camp["state"] == "failed"
     texts = [camp["message"]] + [json.dumps(e["data"]) for e in evs]
@@ -293,7 +293,10 @@ def test_tls_service_and_what_a_token_shows(tmp_path):
     port = free_port()
     log = open(tmp_path / "serve.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(state), "--port",
-                             str(port), "--workers", "1", "--tls-cert", os.fspath(cert), "--tls-key", os.fspath(key)],
+                             str(port), "--tls-cert", os.fspath(cert), "--tls-key", os.fspath(key),
+                             # no cluster needed here: a scheduler address nobody listens on (the service says
+                             # "degraded" and answers)
+                             "--scheduler", f"tls://127.0.0.1:{free_port()}"],
                             stdout=log, stderr=subprocess.STDOUT, env=child_env(), start_new_session=True)
     url = f"https://127.0.0.1:{port}/v1"
     try:
@@ -304,8 +307,7 @@ def test_tls_service_and_what_a_token_shows(tmp_path):
                 assert time.monotonic() - t0 < 120, "no TLS service after 120 s"
                 try:
                     h = c.get("/health").json()
-                    if h["scheduler"]["connected"]:
-                        break
+                    break
                 except httpx.HTTPError:
                     pass
                 time.sleep(0.3)

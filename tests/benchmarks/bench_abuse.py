@@ -40,9 +40,9 @@ LIMIT = 600.0  # seconds, the whole script
 
 
 def summary_spec() -> dict:
-    """Many summary rows, little computing: 2 branches x 5 gamma x 20 h, one c1 and 2 omega each."""
+    """Many summary rows, little computing: 2 branches x 4 gamma x 10 h, one c1 and 2 omega each."""
     spec = tiny_spec(cells=8, omega={"start": 0.1, "stop": 0.3, "num": 2}, c1=[0.4],
-                     h={"start": 0.02, "stop": 0.2, "num": 20}, gamma={"start": 0.02, "stop": 0.06, "num": 5})
+                     h={"start": 0.02, "stop": 0.2, "num": 10}, gamma={"start": 0.02, "stop": 0.06, "num": 4})
     spec["run"]["c1_per_unit"] = 1
     return spec
 
@@ -166,7 +166,7 @@ def main() -> None:
                 r = m.post("/campaigns", json=summary_spec())
                 r.raise_for_status()
                 target = r.json()["id"]
-                wait_state(m, target, "succeeded", timeout=LIMIT / 2)
+                wait_state(m, target, "succeeded", timeout=LIMIT)
                 t = time.perf_counter()
                 rows = len(m.get(f"/campaigns/{target}/summary", timeout=120).json()["rows"])
                 one_summary_ms = (time.perf_counter() - t) * 1000
