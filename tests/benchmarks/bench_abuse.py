@@ -5,7 +5,8 @@ quiet and under abuse.
 
 One `sweep serve` (embedded cluster, 2 worker processes) on 127.0.0.1 in a temporary state directory,
 two tokens. ``mallory`` first computes a campaign of many (branch, gamma, h) rows (a costly `/summary`).
-Then ``bob`` submits a campaign and a probe reads `GET /v1/health` and bob's `GET /v1/campaigns/{id}`
+Then mallory submits a second campaign (it runs, and her streams follow it), ``bob`` submits one, and a
+probe reads `GET /v1/health` and bob's `GET /v1/campaigns/{id}`
 one after the other for ``--seconds`` (quiet), then for ``--seconds`` more while a separate process,
 as mallory: runs ``--summaries`` concurrent loops of `GET /summary` on her campaign, holds ``--streams``
 event streams open (`Accept: text/event-stream`; re-opened when the server ends one), and holds
@@ -47,15 +48,15 @@ def summary_spec() -> dict:
     return spec
 
 
-def victim_spec() -> dict:
-    spec = tiny_spec(cells=12, c1={"start": 0.1, "stop": 0.9, "num": 96}, omega={"start": -0.1, "stop": 0.6,
+def victim_spec(cells: int = 12) -> dict:
+    spec = tiny_spec(cells=cells, c1={"start": 0.1, "stop": 0.9, "num": 96}, omega={"start": -0.1, "stop": 0.6,
                                                                                "num": 40})
     spec["run"]["c1_per_unit"] = 2
     return spec
 
 
-def _abuse(port: int, token: str, cid: str, summaries: int, streams: int, idle: int, seconds: float,
-           ready, out) -> None:
+def _abuse(port: int, token: str, cid: str, stream_cid: str, summaries: int, streams: int, idle: int,
+           seconds: float, ready, out) -> None:
     async def main():
         deadline = time.monotonic() + seconds
         stats = {"summaries_answered": 0, "summary_status": {}, "streams_opened": 0, "streams_refused": 0,
@@ -75,7 +76,7 @@ def _abuse(port: int, token: str, cid: str, summaries: int, streams: int, idle: 
                     await asyncio.sleep(0.2)
 
         async def stream_holder():
-            request = (f"GET /v1/campaigns/{cid}/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+            request = (f"GET /v1/campaigns/{stream_cid}/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
                        f"Authorization: Bearer {token}\r\nAccept: text/event-stream\r\n\r\n").encode()
             while time.monotonic() < deadline:
                 try:
@@ -170,6 +171,10 @@ def main() -> None:
                 t = time.perf_counter()
                 rows = len(m.get(f"/campaigns/{target}/summary", timeout=120).json()["rows"])
                 one_summary_ms = (time.perf_counter() - t) * 1000
+                # her streams follow a campaign that runs (a finished one's stream ends at once)
+                r = m.post("/campaigns", json=victim_spec(cells=11))
+                r.raise_for_status()
+                stream_cid = r.json()["id"]
             with svc.client(bob) as b:
                 r = b.post("/campaigns", json=victim_spec())
                 r.raise_for_status()
@@ -177,7 +182,7 @@ def main() -> None:
             quiet = probe(svc, bob, cid, args.seconds)
             ctx = mp.get_context("spawn")
             ready, out = ctx.Event(), ctx.Queue()
-            proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, args.summaries, args.streams,
+            proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, stream_cid, args.summaries, args.streams,
                                                     args.idle, args.seconds + 5, ready, out))
             proc.start()
             if not ready.wait(60):
