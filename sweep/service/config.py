@@ -40,6 +40,17 @@ class ServiceConfig:
     stream_max_seconds: float = 1800.0  # an event stream is closed after this long (the client reconnects)
     page_max_bytes: int = 1_000_000  # a page of `GET /campaigns` (and of events) stops at about this size
     cache_max_bytes: int = 32_000_000  # the serialized campaigns and summaries kept in memory
+    # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
+    # in max_header_bytes; past max_connections the longest-idle connection is closed
+    header_timeout: float = 20.0
+    keep_alive_timeout: int = 5  # seconds an idle keep-alive connection stays open after a response
+    max_header_bytes: int = 32 * 1024
+    max_request_line: int = 8 * 1024
+    max_connections: int = 512
+    tls_cert: Path | None = None  # serve HTTPS with this certificate (PEM) and key
+    tls_key: Path | None = None
+    log_max_bytes: int = 10 * 1024 * 1024  # service.log rotates at this size (5 old files kept)
+    behind_tls_proxy: bool = False  # a non-loopback bind without tls_cert: a TLS-terminating proxy is in front
 
     @property
     def db_path(self) -> Path:

@@ -38,6 +38,7 @@ from sweep import store as st_store
 from sweep.service.config import ServiceConfig
 from sweep.service.db import TERMINAL, Database
 from sweep.service.engine import RunOutcome, atlas_counts, drive, read_counts
+from sweep.service.guard import public_message
 from sweep.spec import parse_spec
 
 __all__ = ["Dispatcher", "fair_order"]
@@ -222,8 +223,9 @@ class Dispatcher:
                 await self.cluster.start()
         address = self.config.scheduler or self.cluster.scheduler_address
         self.health["address"] = address
-        self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False),
-                                             15)
+        security = self.cluster.security if self.cluster is not None else None  # the embedded one's TLS
+        self.client = await asyncio.wait_for(Client(address, asynchronous=True, timeout=10, set_as_default=False,
+                                                    security=security), 15)
         if self.cluster is not None:  # our own workers: they come up with the scheduler
             await self.client.wait_for_workers(self.cluster.n_workers, timeout=60)
         await self._heartbeat()
@@ -330,6 +332,9 @@ class Dispatcher:
             outcome = None if error is not None else run.task.result()
         if error is not None:
             why = f"{type(error).__name__}: {error}"[:500]
+            # users see no server paths, pids or host names (the log has them)
+            public = public_message(f"{type(error).__name__}: {error}", self.config.atlas_dir,
+                                    self.config.state_dir)[:500]
             counts = None
             with contextlib.suppress(Exception):
                 counts = read_counts(parse_spec(json.loads(row["spec_json"])), Path(row["store"]))
@@ -339,18 +344,18 @@ class Dispatcher:
                 log.warning("campaign %s: every unit is committed; an error after them is not a failure: %s",
                             cid, why)
                 self.transient.pop(cid, None)
-                self._set_state(cid, "succeeded", {"units_computed": 0, "note": why}, cancel_requested=0, **counts)
+                self._set_state(cid, "succeeded", {"units_computed": 0, "note": public}, cancel_requested=0, **counts)
             elif st_store.is_transient(error) and self.transient.get(cid, 0) < self.TRANSIENT_RETRIES:
                 tries = self.transient[cid] = self.transient.get(cid, 0) + 1
                 delay = min(2.0 ** tries, 60.0)
                 self.not_before[cid] = time.monotonic() + delay
                 log.warning("campaign %s: transient error (%s); queued again, retry %d of %d in %.0f s", cid, why,
                             tries, self.TRANSIENT_RETRIES, delay)
-                self._set_state(cid, "queued", {"reason": f"transient error, retried in {delay:.0f} s: {why}"})
+                self._set_state(cid, "queued", {"reason": f"transient error, retried in {delay:.0f} s: {public}"})
             else:
                 log.error("campaign %s: run failed: %s", cid, why)
                 self.transient.pop(cid, None)
-                self._set_state(cid, "failed", {"reason": why}, message=why, cancel_requested=0)
+                self._set_state(cid, "failed", {"reason": public}, message=public, cancel_requested=0)
         elif outcome.kind == "complete":
             self.transient.pop(cid, None)
             self._set_state(cid, "succeeded", {"units_computed": outcome.units_computed}, cancel_requested=0)
