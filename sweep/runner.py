@@ -132,7 +132,8 @@ class Campaign:
         self._params_common = {
             "omega": spec.axes["omega"],
             "solver": {"cells": spec.lattice.cells, "c2": spec.lattice.c2, "boundary": spec.lattice.boundary,
-                       "method": spec.solver.method, "tol": spec.solver.tol, "max_iter": spec.solver.max_iter},
+                       "method": spec.solver.method, "tol": spec.solver.tol, "max_iter": spec.solver.max_iter,
+                       "verdict": spec.verdict.model_dump(mode="json")},
         }
         self._bar = None
         self._last_progress = 0.0

@@ -3,13 +3,14 @@
     [lattice]  cells, c2, boundary
     [grid]     omega, c1, h, gamma: a strictly increasing list or {start, stop, num}; branch: 1, -1, "both" or a list
     [solver]   method, tol, max_iter
+    [verdict]  factors, converged_rtol, finite_size_ratio, unstable_ratio (workers.verdict.Criterion)
     [run]      store, c1_per_unit, retries, max_points, window
 
 Everything is checked at the boundary: :func:`load_spec` / :func:`parse_spec` raise
 :class:`sweep.errors.SpecError` with one line naming the field, the value and what is allowed.
-:func:`spec_hash` identifies the atlas a spec describes: it covers the lattice, the grid, the solver and
-the chunking, not the run-only settings (``store``, ``retries``, ``max_points``, ``window``), so that a
-moved store or a resume with more retries is still the same atlas.
+:func:`spec_hash` identifies the atlas a spec describes: it covers the lattice, the grid, the solver, the
+verdict criterion and the chunking, not the run-only settings (``store``, ``retries``, ``max_points``,
+``window``), so that a moved store or a resume with more retries is still the same atlas.
 
 A relative ``run.store`` is relative to the current working directory of the process that runs the spec.
 """
@@ -29,14 +30,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSche
 from sweep.errors import SpecError
 
 __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "CampaignSpec", "SizeEstimate",
-           "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
+           "VerdictSpec", "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
            "ATLAS_FIELDS", "BYTES_PER_POINT"]
 
-# bytes per grid point on disk, uncompressed: 8 float64 variables, newton_iterations int32, status int8
-BYTES_PER_POINT = 8 * 8 + 4 + 1
+# bytes per grid point on disk, uncompressed: 9 float64 variables, newton_iterations and cells_large int32,
+# status and verdict int8
+BYTES_PER_POINT = 9 * 8 + 2 * 4 + 2 * 1
 DEFAULT_MAX_POINTS = 100_000_000
 # the parts of a spec that determine the atlas (and its hash)
-ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "run": {"c1_per_unit"}}
+ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "verdict": None, "run": {"c1_per_unit"}}
 
 _FROZEN = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -208,6 +210,47 @@ class SolverSpec(BaseModel):
     max_iter: int = Field(30, ge=1, le=10_000)
 
 
+class VerdictSpec(BaseModel):
+    """How a point unstable on the reference lattice is judged (``workers.verdict.Criterion``, docs/verdict.md).
+
+    ``factors``: the larger lattices as multiples of ``[lattice] cells`` (increasing integers >= 2; an empty
+    list computes no larger lattice, so every instability is ``unresolved``).
+    """
+
+    model_config = _FROZEN
+    factors: tuple[int, ...] = (2, 4)
+    converged_rtol: float = Field(1e-3, gt=0, lt=0.5, allow_inf_nan=False)
+    finite_size_ratio: float = Field(0.75, gt=0, lt=1, allow_inf_nan=False)
+    unstable_ratio: float = Field(0.9, gt=0, le=1, allow_inf_nan=False)
+
+    @field_validator("factors", mode="before")
+    @classmethod
+    def _factors(cls, raw: Any) -> tuple[int, ...]:
+        if not isinstance(raw, list | tuple):
+            raise ValueError(f"must be a list of integers >= 2 (got {raw!r})")
+        for v in raw:
+            if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+                raise ValueError(f"must be a list of integers >= 2 (got element {v!r})")
+        if any(b <= a for a, b in zip(raw, raw[1:])):
+            raise ValueError(f"must be strictly increasing (got {list(raw)})")
+        if len(raw) > 4:
+            raise ValueError(f"allows at most 4 larger lattices (got {len(raw)})")
+        return tuple(int(v) for v in raw)
+
+    @model_validator(mode="after")
+    def _ratios(self) -> VerdictSpec:
+        if not self.unstable_ratio > self.finite_size_ratio:
+            raise ValueError(f"`unstable_ratio` must be above `finite_size_ratio` = {self.finite_size_ratio:g} "
+                             f"(got {self.unstable_ratio:g})")
+        return self
+
+    def criterion(self):
+        from workers.verdict import Criterion
+
+        return Criterion(factors=self.factors, finite_size_ratio=self.finite_size_ratio,
+                         unstable_ratio=self.unstable_ratio, converged_rtol=self.converged_rtol)
+
+
 class RunSpec(BaseModel):
     model_config = _FROZEN
     store: str = Field("atlas.zarr", min_length=1)
@@ -224,10 +267,14 @@ class CampaignSpec(BaseModel):
     lattice: LatticeSpec = LatticeSpec()
     grid: GridSpec
     solver: SolverSpec = SolverSpec()
+    verdict: VerdictSpec = VerdictSpec()
     run: RunSpec = RunSpec()
 
     @model_validator(mode="after")
     def _chunking(self) -> CampaignSpec:
+        if self.verdict.factors and self.lattice.cells * self.verdict.factors[-1] > 100_000:
+            raise ValueError(f"`verdict.factors`: the largest lattice, {self.verdict.factors[-1]} x "
+                             f"{self.lattice.cells} cells, is over the 100000 cells allowed")
         n_c1 = len(self.grid.c1)
         if self.run.c1_per_unit > n_c1:
             raise ValueError(f"`run.c1_per_unit`: a unit of {self.run.c1_per_unit} c1 values cannot chunk a c1 axis "
@@ -337,7 +384,8 @@ def parse_spec(data: Any) -> CampaignSpec:
     if isinstance(data, CampaignSpec):
         return data
     if not isinstance(data, dict):
-        raise SpecError(f"spec: must be a table of [lattice], [grid], [solver], [run] (got {type(data).__name__})")
+        raise SpecError(f"spec: must be a table of [lattice], [grid], [solver], [verdict], [run] "
+                        f"(got {type(data).__name__})")
     try:
         return CampaignSpec.model_validate(data)
     except ValidationError as exc:

@@ -48,6 +48,7 @@ from sweep.plan import DIMS, DONE, FAILED, PENDING, Plan, Unit, make_plan, unit_
 from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
 from sweep.storage import Location, is_url, location
 from workers import status as st
+from workers import verdict as vd
 
 __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
            "template_dataset", "create_or_open", "create_template", "read_attrs", "read_spec", "check_spec",
@@ -74,12 +75,25 @@ VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
     "edge_amplitude": {"long_name": "edge amplitude |psi_1|", "units": "1"},
     "localization": {"long_name": "fraction of the power in the first quarter of the lattice", "units": "1"},
     "mode_localization": {"long_name": "fraction of the leading eigenmode's norm in the first quarter of the lattice",
-                          "units": "1"},
+                          "units": "1",
+                          "comment": "a diagnostic only: it does not tell a finite-size instability from a real one "
+                                     "(PHYSICS.md section 5); the verdict does"},
     "newton_iterations": {"long_name": "Newton iterations of the last continuation step", "units": "1"},
     "residual": {"long_name": "max norm of the stationary residual", "units": "1"},
     "status": {"long_name": "status of the grid point", "units": "1", "flag_values": list(st.FLAG_VALUES),
                "flag_meanings": st.FLAG_MEANINGS,
                "comment": "0 (the fill value) means not computed; float variables are NaN where status != ok"},
+    "verdict": {"long_name": "stability verdict from the leading growth rate on the reference and larger lattices",
+                "units": "1", "flag_values": list(vd.FLAG_VALUES), "flag_meanings": vd.FLAG_MEANINGS,
+                "comment": "0 (the fill value) means not computed; stable: max_re_lambda <= stability_tolerance; "
+                           "unstable: the growth rate converges as the lattice grows; finite_size: it falls toward "
+                           "zero; unresolved: the lattices tried do not settle it; no_state: status != ok "
+                           "(docs/verdict.md)"},
+    "max_re_lambda_large": {"long_name": "largest real part of the linearization spectrum on the largest lattice "
+                                         "the verdict used (cells_large cells)", "units": "1",
+                            "comment": "NaN where only the reference lattice was needed (stable or no state)"},
+    "cells_large": {"long_name": "unit cells of the largest lattice the verdict used", "units": "1",
+                    "comment": "0 where only the reference lattice was needed"},
 }
 COORD_ATTRS: dict[str, dict[str, str]] = {
     "branch": {"long_name": "phase-locked branch s", "units": "1"},
@@ -157,6 +171,12 @@ def template_dataset(spec: CampaignSpec, plan: Plan | None = None):
         "sweep_spec_hash": plan.hash,
         "lattice_cells": lat.cells, "lattice_c2": lat.c2, "lattice_boundary": lat.boundary,
         "solver_method": sol.method, "solver_tol": sol.tol, "solver_max_iter": sol.max_iter,
+        "stability_tolerance": vd.STABILITY_TOL,
+        "verdict_factors": list(spec.verdict.factors),
+        "verdict_cells": spec.verdict.criterion().lattices(lat.cells),
+        "verdict_converged_rtol": spec.verdict.converged_rtol,
+        "verdict_finite_size_ratio": spec.verdict.finite_size_ratio,
+        "verdict_unstable_ratio": spec.verdict.unstable_ratio,
         "c1_per_unit": spec.run.c1_per_unit,
         **provenance(),
         "created": _now(), "updated": _now(),
@@ -669,6 +689,7 @@ def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:
         fill = np.nan if np.dtype(dtype).kind == "f" else 0
         out[name] = np.full(shape, fill, dtype=dtype)
     out["status"][:] = st.FAILED
+    out["verdict"][:] = vd.NO_STATE
     return out
 
 

@@ -249,10 +249,15 @@ GOLDEN_SCHEMA = {
     "variables": {"max_re_lambda": "float64", "leading_imag": "float64", "power": "float64",
                   "power_paper": "float64", "edge_amplitude": "float64", "localization": "float64",
                   "mode_localization": "float64", "newton_iterations": "int32", "residual": "float64",
-                  "status": "int8"},
+                  "status": "int8", "verdict": "int8", "max_re_lambda_large": "float64", "cells_large": "int32"},
     "flag_values": [0, 1, 2, 3, 4, 5, 6, 7],
     "flag_meanings": "not_computed ok below_onset no_phase_locked_state not_topological not_converged "
                      "branch_ended failed",
+    # the verdict codes other tools read (the boundary tracer among them): pinned
+    "verdict_flag_values": [0, 1, 2, 3, 4, 5],
+    "verdict_flag_meanings": "not_computed stable unstable finite_size unresolved no_state",
+    "verdict_attrs": ["stability_tolerance", "verdict_factors", "verdict_cells", "verdict_converged_rtol",
+                      "verdict_finite_size_ratio", "verdict_unstable_ratio"],
 }
 
 
@@ -266,6 +271,12 @@ def test_the_atlas_schema_is_pinned(template):
         assert list(ds[name].dims) == GOLDEN_SCHEMA["dims"], name
     assert ds["status"].attrs["flag_values"] == GOLDEN_SCHEMA["flag_values"]
     assert ds["status"].attrs["flag_meanings"] == GOLDEN_SCHEMA["flag_meanings"]
+    assert ds["verdict"].attrs["flag_values"] == GOLDEN_SCHEMA["verdict_flag_values"]
+    assert ds["verdict"].attrs["flag_meanings"] == GOLDEN_SCHEMA["verdict_flag_meanings"]
+    assert json.loads((path / "verdict" / "zarr.json").read_text())["fill_value"] == 0  # not computed
+    for key in GOLDEN_SCHEMA["verdict_attrs"]:
+        assert key in ds.attrs, key
+    assert ds.attrs["verdict_cells"] == [spec.lattice.cells * f for f in (1, *spec.verdict.factors)]
     zarr_format = json.loads((path / "zarr.json").read_text())["zarr_format"]
     assert zarr_format == 3
 

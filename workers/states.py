@@ -35,6 +35,10 @@ VARIABLES = {
     "newton_iterations": "int32",
     "residual": "float64",
     "status": "int8",
+    # the verdict and the growth rate on the largest lattice it used (workers.verdict; filled by workers.unit)
+    "verdict": "int8",
+    "max_re_lambda_large": "float64",
+    "cells_large": "int32",
 }
 
 
