@@ -1,7 +1,13 @@
-"""``sweep point``: one edge state, continued from the onset: its numbers, its profile and spectrum."""
+"""``sweep point``: one edge state, continued from the onset: its numbers, its profile and spectrum.
+
+If the state is unstable on its lattice of N cells, the same branch is computed on the larger lattices of the
+verdict (``--verdict-factors``, default 2N and 4N, as ``[verdict] factors`` of a campaign), and the JSON
+reports the verdict (``workers.verdict``) and the leading growth rate on each lattice used.
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 
@@ -59,13 +65,33 @@ def state_parameters(args) -> dict:
                 boundary=args.boundary, method=args.method, tol=tol, max_iter=max_iter)
 
 
+def _factors(text: str) -> tuple[int, ...]:
+    """``--verdict-factors``: '2,4' -> (2, 4); 'none' -> ()."""
+    if text.strip().lower() in ("none", ""):
+        return ()
+    try:
+        out = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be integers >= 2, comma-separated, increasing, or 'none' "
+                                         f"(got {text!r})") from None
+    if any(f < 2 for f in out) or any(b <= a for a, b in zip(out, out[1:])) or len(out) > 4:
+        raise argparse.ArgumentTypeError(f"must be at most 4 integers >= 2, comma-separated, increasing, or "
+                                         f"'none' (got {text!r})")
+    return out
+
+
 def _clean(x: float):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
-def point_summary(state) -> dict:
-    """The JSON object of ``sweep point --json`` (keys of DESIGN.md, plus the parameters)."""
+def point_summary(state, verdict: int | None = None, lattices: list[dict] | None = None) -> dict:
+    """The JSON object of ``sweep point --json`` (keys of DESIGN.md, plus the parameters).
+
+    ``verdict``, ``lattices``: from ``workers.verdict.lattice_scan`` (``verdict`` is then one of its flag
+    names and ``growth_rates`` lists ``{"cells", "max_re_lambda"}`` per lattice used); None: not computed.
+    """
     from workers import closed_forms as cf
+    from workers import verdict as vd
     from workers.status import FLAGS
 
     names = {v: k for k, v in FLAGS.items()}
@@ -81,16 +107,28 @@ def point_summary(state) -> dict:
         "power": state.power,
         "max_re_lambda": lead.real,
         "leading_eigenvalue": [lead.real, abs(lead.imag)],
-        "instability": ("none" if not lead.real > 0 else "oscillatory" if abs(lead.imag) > 1e-9 else "exponential"),
+        "instability": ("none" if not lead.real > vd.stability_tolerance(state.gamma) else
+                        "oscillatory" if abs(lead.imag) > 1e-9 else "exponential"),
+        "stability_tolerance": vd.stability_tolerance(state.gamma),
+        "verdict": vd.NAMES[verdict] if verdict is not None else "not_computed",
+        "growth_rates": lattices or [],
         "edge_amplitude": abs(state.psi[0]) if state.psi is not None else float("nan"),
         "localization": state.localization,
         "mode_localization": spec.mode_localization if spec is not None else float("nan"),
         "power_paper": float(cf.paper_power(state.nu, state.c1, state.lattice.c2)),
-        "power_onset_slope": cf.onset_slope(state.c1, state.lattice.c2) * state.nu,
+        # the exact onset law P = (c1^2 + c2^2) / (c2^2 - c1^2) nu (PHYSICS.md section 4) at this nu: a power
+        "power_onset_law": cf.onset_slope(state.c1, state.lattice.c2) * state.nu,
         "newton_iterations": state.newton_iterations,
         "residual": state.residual,
     }
-    return {k: ([_clean(v) for v in val] if isinstance(val, list) else _clean(val)) for k, val in out.items()}
+    def clean(val):
+        if isinstance(val, dict):
+            return {k: clean(v) for k, v in val.items()}
+        if isinstance(val, list):
+            return [clean(v) for v in val]
+        return _clean(val)
+
+    return {k: clean(val) for k, val in out.items()}
 
 
 def _run(args) -> int:
@@ -104,7 +142,15 @@ def _run(args) -> int:
     from workers.states import solve_point
 
     state = solve_point(**params)
-    summary = point_summary(state)
+    verdict, lattices = None, None
+    if state.status == 1:
+        from workers.verdict import Criterion, lattice_scan
+
+        kw = {k: params[k] for k in ("c2", "boundary", "method", "tol", "max_iter")}
+        verdict, lattices = lattice_scan(params["omega"], params["c1"], params["h"], params["gamma"],
+                                         params["branch"], state.spectrum.leading.real, cells=params["cells"],
+                                         criterion=Criterion(factors=args.verdict_factors), **kw)
+    summary = point_summary(state, verdict, lattices)
     if args.plot and state.psi is not None:
         from sweep.plot_state import save_state_figure
 
@@ -123,5 +169,8 @@ def register(sub) -> None:
                        description=__doc__)
     add_state_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--verdict-factors", type=_factors, default=(2, 4), metavar="F,F",
+                   help="larger lattices for the verdict of an unstable state, as multiples of --cells "
+                        "(default 2,4; 'none': only the reference lattice)")
     p.add_argument("--plot", metavar="FILE", help="draw the Re/Im profile and the spectrum (PNG/PDF/SVG)")
     p.set_defaults(func=_run)

@@ -62,3 +62,24 @@ def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path):
     assert len(lines) == 1 and message in lines[0], r.stderr
     assert "Traceback" not in r.stderr
     assert not png.exists()
+
+
+def test_point_json_reports_the_verdict_and_the_rate_on_each_lattice():
+    """(0.13, 0.6) conservative: unstable on 50 cells, its rate falls by about half per doubling (PHYSICS.md
+    section 5): each reported rate is the state's own on that lattice (solve_point, computed here)."""
+    r = sweep("point", "--omega", "0.13", "--c1", "0.6", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert "power_onset_slope" not in out  # it was slope x nu, a power
+    assert_allclose(out["power_onset_law"], (0.6**2 + 1) / (1 - 0.6**2) * 0.13, rtol=1e-12)
+    assert [g["cells"] for g in out["growth_rates"]] == [50, 100, 200]
+    for g in out["growth_rates"]:
+        assert_allclose(g["max_re_lambda"], solve_point(0.13, 0.6, 0.0, 0.0, 1, cells=g["cells"]).spectrum.leading.real,
+                        rtol=1e-9)
+    rates = [g["max_re_lambda"] for g in out["growth_rates"]]
+    assert rates[2] / rates[1] < 0.6 and out["verdict"] == "finite_size"
+    # a stable state needs no larger lattice
+    out = json.loads(sweep("point", "--omega", "0.1", "--c1", "0.6", "--h", "0.05", "--gamma", "0.04", "--branch",
+                           "-1", "--json").stdout)
+    assert out["verdict"] == "stable" and [g["cells"] for g in out["growth_rates"]] == [50]
+    assert out["max_re_lambda"] <= out["stability_tolerance"]
