@@ -57,7 +57,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("show", help="per (branch, gamma, h): fraction stable, largest growth rate")
     p.add_argument("store", metavar="STORE")
-    p.add_argument("--tol", type=float, default=None, help="stability tolerance on max Re lambda (default 1e-8)")
+    p.add_argument("--tol", type=float, default=None,
+                   help="stability tolerance on max Re lambda on the reference lattice "
+                        "(default: the atlas's, 1e-6, with its verdict; another value ignores the verdict)")
     p.add_argument("--json", action="store_true", help="print JSON records")
     p.set_defaults(func=_show)
 
@@ -218,21 +220,31 @@ def _show(args) -> int:
     import sweep
 
     ds = sweep.open_atlas(path)
-    tol = queries.STABILITY_TOL if args.tol is None else args.tol
-    rows = queries.summary_rows(ds, tol)
+    rows = queries.summary_rows(ds, args.tol)
+    tol = queries.atlas_tolerance(ds) if args.tol is None else args.tol
     if args.json:
         print(json.dumps({"tol": tol, "rows": rows}))
         return 0
-    print(f"stable: status ok and max Re lambda <= {tol:g}")
-    print(f"{'branch':>6} {'gamma':>8} {'h':>8} {'computed':>10} {'states':>8} {'stable':>7} "
-          f"{'max Re lambda':>14} {'at omega':>9} {'at c1':>7}")
+    if args.tol is None and "verdict" in ds.data_vars:
+        cells = ds.attrs.get("verdict_cells")
+        print(f"stable: status ok and max Re lambda <= {tol:g}; an instability is judged on {cells} cells: "
+              f"unstable (converges), finite-size (falls toward zero), unresolved")
+    else:
+        print(f"stable: status ok and max Re lambda <= {tol:g}")
+
+    def count(v):
+        return "-" if v is None else str(v)
+
+    print(f"{'branch':>6} {'gamma':>8} {'h':>8} {'computed':>10} {'states':>8} {'stable':>7} {'unstable':>8} "
+          f"{'finite-size':>11} {'unresolved':>10} {'max Re lambda':>14} {'at omega':>9} {'at c1':>7}")
     for r in rows:
         frac = "-" if r["stable_fraction"] is None else f"{r['stable_fraction']:.1%}"
         lam = "-" if r["max_re_lambda"] is None else f"{r['max_re_lambda']:.3e}"
         om = "-" if r["omega_at"] is None else f"{r['omega_at']:.4g}"
         c1 = "-" if r["c1_at"] is None else f"{r['c1_at']:.4g}"
         print(f"{r['branch']:>6} {r['gamma']:>8.4g} {r['h']:>8.4g} {r['computed']:>5}/{r['points']:<4} "
-              f"{r['states']:>8} {frac:>7} {lam:>14} {om:>9} {c1:>7}")
+              f"{r['states']:>8} {frac:>7} {count(r['unstable']):>8} {count(r['finite_size']):>11} "
+              f"{count(r['unresolved']):>10} {lam:>14} {om:>9} {c1:>7}")
     return 0
 
 

@@ -15,6 +15,7 @@ from sweep.runner import run_campaign
 from sweep.spec import parse_spec, spec_hash
 from tests.conftest import assert_atlas_equal, reference_atlas, run_sweep, write_spec
 from workers import status as st
+from workers import verdict as vd
 from workers.states import VARIABLES, solve_point
 
 pytestmark = pytest.mark.cluster
@@ -57,7 +58,7 @@ def test_atlas_dims_variables_attributes_and_flags(finished):
     for name, dtype in VARIABLES.items():
         if np.dtype(dtype).kind == "f":
             assert np.isnan(ds[name].values[status != st.OK]).all(), name
-            if name != "power_paper":  # NaN outside its validity
+            if name not in ("power_paper", "max_re_lambda_large"):  # NaN outside its validity / where not needed
                 assert np.isfinite(ds[name].values[status == st.OK]).all(), name
 
 
@@ -101,7 +102,8 @@ def test_status_and_show(finished):
     assert rep["points"]["done"] == 80 and rep["last_run"]["points"] == 80
     proc = run_sweep("show", str(store))
     assert proc.returncode == 0, proc.stderr
-    assert "max Re lambda <= 1e-08" in proc.stdout and len(proc.stdout.strip().splitlines()) == 4
+    assert "max Re lambda <= 1e-06" in proc.stdout and len(proc.stdout.strip().splitlines()) == 4
+    assert "finite-size" in proc.stdout.splitlines()[1]
 
 
 def test_queries_on_the_atlas(finished):
@@ -110,7 +112,18 @@ def test_queries_on_the_atlas(finished):
     mask = queries.stable_mask(ds).load()
     assert mask.attrs["tol"] == queries.STABILITY_TOL
     ok = ds.status.values == st.OK
-    np.testing.assert_array_equal(mask.values, ok & (ds.max_re_lambda.values <= 1e-8))
+    np.testing.assert_array_equal(mask.values, ok & (ds.max_re_lambda.values <= 1e-6))
+    # the verdict: no_state where there is no state; stable exactly where the reference lattice is; and an
+    # instability's rate on the largest lattice used is stored next to it
+    v = ds.verdict.values
+    np.testing.assert_array_equal(v == vd.NO_STATE, ~ok)
+    np.testing.assert_array_equal(v == vd.STABLE, mask.values)
+    judged = ok & ~mask.values
+    assert np.isin(v[judged], [vd.UNSTABLE, vd.FINITE_SIZE, vd.UNRESOLVED]).all()
+    large = ds.max_re_lambda_large.values
+    assert np.isfinite(large[np.isin(v, [vd.UNSTABLE, vd.FINITE_SIZE])]).all() and np.isnan(large[~judged]).all()
+    rows = queries.summary_rows(ds)
+    assert sum(r["finite_size"] + r["unstable"] + r["unresolved"] for r in rows) == int(judged.sum())
     frac = queries.stable_fraction(ds).load()
     for ib in range(2):
         sel = ok[ib, 0, 0]

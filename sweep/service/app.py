@@ -553,7 +553,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
     @router.get("/campaigns/{cid}/summary", response_model=m.Summary, responses=_responses(404, 409))
     async def summary(cid: str, user: UserDep,
                       tol: Annotated[float | None, Query(gt=0, lt=1, description="stability tolerance on max Re lambda "
-                                                  "(default 1e-8, as `sweep show`)")] = None) -> m.Summary:
+                                                  "(default: the atlas's, with its verdict, as `sweep show`)")]
+                      = None) -> m.Summary:
         from sweep.queries import STABILITY_TOL
         from sweep.service.engine import summary_rows
 
@@ -561,9 +562,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         store = Path(row["store"])
         if not (store / "zarr.json").exists():
             raise ProblemError(409, "No atlas yet", f"campaign {cid} has not created its atlas yet", kind="no-atlas")
-        tol = STABILITY_TOL if tol is None else tol
         rows = await asyncio.to_thread(summary_rows, store, tol)
-        return m.Summary(campaign_id=cid, tol=tol, rows=rows)
+        return m.Summary(campaign_id=cid, tol=STABILITY_TOL if tol is None else tol, rows=rows)
 
     @router.get("/campaigns/{cid}/atlas", response_model=m.AtlasInfo, responses=_responses(404))
     async def atlas(cid: str, user: UserDep) -> m.AtlasInfo:

@@ -235,7 +235,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
 
 # ---------------------------------------------------------------- read-outs
-def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
+def summary_rows(path: Path, tol: float | None = None) -> list[dict[str, Any]]:
     """The rows of ``sweep show --json`` (the same numbers, from :func:`sweep.queries.summary`)."""
     import sweep
     from sweep import queries

@@ -134,6 +134,10 @@ class SummaryRow(BaseModel):
     states: int
     failed: int
     stable_fraction: float | None
+    unstable: int | None = Field(None, description="points whose instability converges as the lattice grows")
+    finite_size: int | None = Field(None, description="points unstable on the reference lattice only: the growth "
+                                                     "rate falls toward zero as the lattice grows")
+    unresolved: int | None = Field(None, description="unstable points the lattices tried do not settle")
     max_re_lambda: float | None
     omega_at: float | None
     c1_at: float | None
