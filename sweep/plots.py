@@ -11,7 +11,9 @@ saved by :func:`save_figure` with the metadata that would change from run to run
 same atlas gives the same file.
 
 Stability (PHYSICS.md section 5): driven-damped stable iff max Re lambda < tol, conservative (h = Gamma = 0)
-stable iff max Re lambda <= tol; ``STABILITY_TOL`` is written on every figure that uses it.
+stable iff max Re lambda <= tol, with the one tolerance ``workers.verdict.STABILITY_TOL`` (written on every
+figure that uses it). Which instabilities are finite-size artefacts of the lattice is the atlas's ``verdict``
+(the growth rate on larger lattices), never the mode localization, which is a diagnostic only.
 
 The sign of h is not physics (PHYSICS.md section 3): the atlas at -h equals +h on the same branch. The
 paper's h = +0.05 panels are branch s = +1 and its h = -0.05 panels are branch s = -1; panels here are
@@ -32,6 +34,7 @@ from matplotlib.patches import Patch
 from sweep.errors import InputError
 from workers import closed_forms as cf
 from workers import status as st
+from workers import verdict as vd
 from workers.lattice import linearization_dense, make_lattice
 
 __all__ = [
@@ -65,7 +68,7 @@ __all__ = [
     "save_figure",
 ]
 
-STABILITY_TOL = 1e-6
+STABILITY_TOL = vd.STABILITY_TOL  # the one stability tolerance (workers.verdict), not a copy
 LOCALIZATION_THRESHOLD = 0.5  # a uniform state holds 0.25 of its power in the first quarter of the lattice
 IMAG_TOL = 1e-6  # |Im lambda| below this: an exponential (real) instability
 SYMLOG_LINTHRESH = 1e-4  # the heatmaps' colour scale is linear within +-1e-4, logarithmic beyond
@@ -76,7 +79,7 @@ CMAP = "RdBu_r"
 GREY_BELOW_ONSET = "0.8"  # no nontrivial state (nu_s <= 0): light
 GREY_NOT_OK = "0.45"  # computed but no state (not converged, branch ended, failed, ...): mid grey
 STATUS_CMAP = ListedColormap([GREY_BELOW_ONSET, GREY_NOT_OK])
-HATCHES = ("....", "////")  # bulk-mode instability, delocalized state
+HATCHES = ("....", "////", "xxxx")  # finite-size instability, delocalized state, unresolved instability
 
 
 # --------------------------------------------------------------------------- selection and classification
@@ -108,6 +111,13 @@ def select(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None) -> xr.Da
     if c1 is not None:
         index["c1"] = _pick(ds, "c1", c1)
     return ds.sel(index)
+
+
+def _verdict(sl: xr.Dataset) -> np.ndarray:
+    """The verdict codes of a slice (all ``not_computed`` for an atlas written before the verdict existed)."""
+    if "verdict" in sl.data_vars:
+        return np.asarray(sl["verdict"].values)
+    return np.zeros(sl["status"].shape, dtype=np.int8)
 
 
 def is_conservative(gamma: float, h: float) -> bool:
@@ -225,7 +235,7 @@ class HeatmapDrawn:
     status_mesh: object  # the grey layer: 0 below onset, 1 other non-ok status, masked where ok
     status_layer: np.ma.MaskedArray
     stable: np.ndarray
-    hatched: dict[str, np.ndarray] = field(default_factory=dict)  # "bulk_mode", "delocalized" -> bool (c1, x)
+    hatched: dict[str, np.ndarray] = field(default_factory=dict)  # "finite_size", "delocalized", "unresolved"
     boundary: dict[str, object] = field(default_factory=dict)  # "onset", "band" -> Line2D
     norm: object = None
 
@@ -238,9 +248,10 @@ def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x:
 
     Diverging ``RdBu_r`` centred at zero (blue stable, red unstable); the black contour is the stability
     boundary max Re lambda = tol; grey marks points without a state (light: below onset, darker: any
-    other status); dots hatch instabilities carried by a bulk mode of the finite lattice
-    (mode_localization < ``threshold``, PHYSICS.md section 5), slashes delocalized states
-    (localization < ``threshold``). The dashed lines are the analytic existence region 0 < nu_s < |c2 - c1|.
+    other status); dots hatch finite-size instabilities (the atlas's ``verdict`` is ``finite_size``: the growth
+    rate falls toward zero as the lattice grows, PHYSICS.md section 5), crosses unresolved ones, slashes
+    delocalized states (localization < ``threshold``). The dashed lines are the analytic existence region
+    0 < nu_s < |c2 - c1|.
     ``x="nu"`` draws over nu_s = omega - s chi instead of omega.
     """
     if ax is None:
@@ -267,9 +278,11 @@ def plot_heatmap(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, x:
     if stable.any() and unstable.any() and min(stable.shape) > 1:
         ax.contour(xs, c1, np.ma.masked_array(stable.astype(float), mask=~ok), levels=[0.5], colors="k",
                    linewidths=0.8)
+    verdict = _verdict(sl)
     hatched = {
-        "bulk_mode": unstable & (sl.mode_localization.values < threshold),
+        "finite_size": ok & (verdict == vd.FINITE_SIZE),
         "delocalized": ok & (sl.localization.values < threshold),
+        "unresolved": ok & (verdict == vd.UNRESOLVED),
     }
     for mask, hatch in zip(hatched.values(), HATCHES):
         _hatch(ax, xs, c1, mask, hatch)
@@ -297,9 +310,11 @@ def heatmap_legend_handles(threshold: float = LOCALIZATION_THRESHOLD) -> list[Pa
     return [Patch(facecolor=GREY_BELOW_ONSET, edgecolor="0.6", label="below onset (no state)"),
             Patch(facecolor=GREY_NOT_OK, label="no state (not converged, ...)"),
             Patch(facecolor="none", edgecolor="k", hatch=HATCHES[0],
-                  label=f"bulk-mode instability (mode localization < {threshold:g})"),
+                  label="finite-size instability (rate falls on larger lattices)"),
             Patch(facecolor="none", edgecolor="k", hatch=HATCHES[1],
-                  label=f"delocalized state (localization < {threshold:g})")]
+                  label=f"delocalized state (localization < {threshold:g})"),
+            Patch(facecolor="none", edgecolor="k", hatch=HATCHES[2],
+                  label="unresolved instability (the lattices tried do not settle it)")]
 
 
 def heatmap_figure(panels, *, tol: float = STABILITY_TOL, x: str = "omega", labels=None, scale: str = "symlog",
@@ -350,7 +365,7 @@ class PowerDrawn:
     slope_line: object  # Line2D, P = slope * nu_s near onset
     slope: float
     stable: np.ndarray
-    bulk_mode: np.ndarray  # unstable through a bulk mode of the finite lattice (rug of ticks at the bottom)
+    finite_size: np.ndarray  # the verdict says finite_size (rug of ticks at the bottom)
     delocalized: np.ndarray  # localization < threshold (rug of ticks at the top)
     inset: object = None  # the zoom on the onset, with the same three curves
 
@@ -363,8 +378,8 @@ def plot_power(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None, ax=N
     Solid: the numerical branch, blue where stable, red where unstable (tolerance ``tol``); dashed: the
     paper's approximation ``power_paper`` (eq:power_edge_approx); dash-dotted: the exact onset slope
     P = (c1^2 + c2^2) / (c2^2 - c1^2) nu_s (PHYSICS.md section 4) for 0 < nu_s < ``slope_range``.
-    Ticks along the bottom mark instabilities carried by a bulk mode of the finite lattice, along the
-    top delocalized states (both with ``threshold``). The inset zooms on the onset, where the paper's
+    Ticks along the bottom mark finite-size instabilities (the atlas's ``verdict``), along the top
+    delocalized states (localization < ``threshold``). The inset zooms on the onset, where the paper's
     curve sits below the exact slope by 1 / (1 + rho^2).
     """
     c1 = _pick(ds, "c1", c1)  # one omega line: c1 must be given unless the atlas has only one
@@ -378,7 +393,7 @@ def plot_power(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None, ax=N
     power = np.where(ok, sl.power.values, np.nan)
     stable = stable_mask(sl.max_re_lambda.values, g, hh, tol) & ok
     unstable = ok & ~stable
-    bulk = unstable & (sl.mode_localization.values < threshold)
+    finite = unstable & (_verdict(sl) == vd.FINITE_SIZE)
     deloc = ok & (sl.localization.values < threshold)
     slope = cf.onset_slope(c, lat["c2"])
     w0 = cf.onset_omega(hh, g, b)
@@ -407,9 +422,9 @@ def plot_power(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None, ax=N
     l_st, l_un, l_pp, l_sl = lines[0]
     ax.axvline(w0, color="0.6", lw=0.6, ls=":")
     ax.axvline(w0 + abs(lat["c2"] - c), color="0.6", lw=0.6, ls=":")
-    if bulk.any():
-        ax.plot(omega[bulk], np.zeros(bulk.sum()), "|", color="0.3", ms=6, mew=0.8, transform=ax.get_xaxis_transform(),
-                clip_on=False, label="bulk-mode instability")
+    if finite.any():
+        ax.plot(omega[finite], np.zeros(finite.sum()), "|", color="0.3", ms=6, mew=0.8,
+                transform=ax.get_xaxis_transform(), clip_on=False, label="finite-size instability")
     if deloc.any():
         ax.plot(omega[deloc], np.ones(deloc.sum()), "|", color="tab:purple", ms=6, mew=0.8,
                 transform=ax.get_xaxis_transform(), clip_on=False, label="delocalized state")
@@ -423,7 +438,7 @@ def plot_power(ds: xr.Dataset, *, branch=None, gamma=None, h=None, c1=None, ax=N
     if legend:
         ax.legend(fontsize=6.5, loc="lower right", title=f"stable: max Re λ {'≤' if is_conservative(g, hh) else '<'} "
                   f"{tol:g}", title_fontsize=6.5, framealpha=0.9)
-    return PowerDrawn(ax, sl, omega, l_st, l_un, l_pp, l_sl, slope, stable, bulk, deloc, ax_inset)
+    return PowerDrawn(ax, sl, omega, l_st, l_un, l_pp, l_sl, slope, stable, finite, deloc, ax_inset)
 
 
 def power_figure(panels, *, tol: float = STABILITY_TOL, labels=None, suptitle=None,
@@ -522,7 +537,7 @@ def chart_classes(sl: xr.Dataset, tol: float = STABILITY_TOL, imag_tol: float = 
 def plot_stability_chart(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=None, tol: float = STABILITY_TOL,
                          threshold: float = LOCALIZATION_THRESHOLD, title: str | None = None) -> ChartDrawn:
     """Stability classes over (nu_s, c1): stable / oscillatory / exponential, hatched where the
-    instability is a bulk mode or the state is delocalized; dashed: nu = |c2 - c1| (band edge)."""
+    instability is finite-size (the verdict) or the state is delocalized; dashed: nu = |c2 - c1| (band edge)."""
     if ax is None:
         ax = Figure(figsize=(5.6, 4.4), layout="constrained").subplots()
     sl = select(ds, branch=branch, gamma=gamma, h=h).transpose("c1", "omega")
@@ -535,8 +550,10 @@ def plot_stability_chart(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=
                          rasterized=True)
     ok = classes > 0
     unstable = classes >= 2
-    hatched = {"bulk_mode": unstable & (sl.mode_localization.values < threshold),
-               "delocalized": ok & (sl.localization.values < threshold)}
+    verdict = _verdict(sl)
+    hatched = {"finite_size": unstable & (verdict == vd.FINITE_SIZE),
+               "delocalized": ok & (sl.localization.values < threshold),
+               "unresolved": unstable & (verdict == vd.UNRESOLVED)}
     for mask, hatch in zip(hatched.values(), HATCHES):
         _hatch(ax, nu, c1, mask, hatch)
     c1_line = np.linspace(c1.min(), min(c1.max(), lat["c2"]), 200)
@@ -546,8 +563,9 @@ def plot_stability_chart(ds: xr.Dataset, *, branch=None, gamma=None, h=None, ax=
     ax.set(xlabel="ν" if is_conservative(g, hh) else "ν_s", ylabel="c1")
     ax.set_title(title if title is not None else panel_label(b, g, hh), fontsize=9)
     handles = [Patch(facecolor=CHART_CMAP(k), label=lab) for k, lab in CHART_CLASSES.items()]
-    handles += [Patch(facecolor="none", edgecolor="k", hatch="....", label=f"bulk mode (mode loc. < {threshold:g})"),
-                Patch(facecolor="none", edgecolor="k", hatch="////", label=f"delocalized (loc. < {threshold:g})")]
+    handles += [Patch(facecolor="none", edgecolor="k", hatch=HATCHES[0], label="finite-size (verdict)"),
+                Patch(facecolor="none", edgecolor="k", hatch=HATCHES[1], label=f"delocalized (loc. < {threshold:g})"),
+                Patch(facecolor="none", edgecolor="k", hatch=HATCHES[2], label="unresolved (verdict)")]
     ax.legend(handles=handles, fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, frameon=False)
     return ChartDrawn(ax, sl, nu, classes, mesh, hatched)
 

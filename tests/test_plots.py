@@ -18,6 +18,7 @@ from sweep.cli import main
 from sweep.errors import InputError
 from workers import closed_forms as cf
 from workers import status as st
+from workers import verdict as vd
 from workers.lattice import linearization_dense, make_lattice
 
 C1 = [0.3, 0.45, 0.6, 0.75]
@@ -90,10 +91,11 @@ def test_heatmap_draws_the_atlas_slice(atlases, branch, h):
     # the colour scale is centred at zero
     assert d.norm(0.0) == pytest.approx(0.5)
     assert isinstance(d.norm, SymLogNorm)
-    # hatching: bulk-mode instabilities and delocalized states, from the atlas variables
+    # hatching: finite-size and unresolved instabilities from the verdict, delocalized states from localization
     m = ref.max_re_lambda.values
-    unstable = ok & (m >= plots.STABILITY_TOL)
-    assert_array_equal(d.hatched["bulk_mode"], unstable & (ref.mode_localization.values < 0.5))
+    assert_array_equal(d.hatched["finite_size"], ok & (ref.verdict.values == vd.FINITE_SIZE))
+    assert_array_equal(d.hatched["unresolved"], ok & (ref.verdict.values == vd.UNRESOLVED))
+    assert_array_equal(d.stable, ref.verdict.values == vd.STABLE)  # the figure's tolerance is the verdict's
     assert_array_equal(d.hatched["delocalized"], ok & (ref.localization.values < 0.5))
     assert_array_equal(d.stable, ok & (m < plots.STABILITY_TOL))
     # the analytic existence region: omega = s chi and omega = s chi + (c2 - c1)
@@ -155,6 +157,7 @@ def test_power_line_draws_the_atlas_line(atlases, which, sel):
     assert_array_equal(y, np.where(stable, ref.power.values, np.nan))
     assert_array_equal(d.unstable_line.get_ydata(), np.where(ok & ~stable, ref.power.values, np.nan))
     assert_array_equal(d.paper_line.get_ydata(), ref.power_paper.values)
+    assert_array_equal(d.finite_size, ok & ~stable & (ref.verdict.values == vd.FINITE_SIZE))
     assert d.stable_line.get_color() != d.unstable_line.get_color()
     assert d.paper_line.get_linestyle() == "--"
     # the exact onset slope (c1^2 + c2^2) / (c2^2 - c1^2), not the paper's c2^2 / (c2^2 - c1^2)
