@@ -222,8 +222,8 @@ def fig3(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         "Blue stable, red unstable (tolerance on max Re λ below); dashed: the paper's "
                         "approximation eq:power_edge_approx; dash-dotted: the exact onset slope "
                         "(c1² + c2²)/(c2² − c1²) (PHYSICS.md §4), which the numerics follow and the paper's "
-                        "c2²/(c2² − c1²) misses (inset). Ticks: bulk-mode instabilities (bottom), delocalized "
-                        "states (top).",
+                        "c2²/(c2² − c1²) misses (inset). Ticks: finite-size instabilities (bottom: the atlas's "
+                        "verdict, their growth rate falls toward zero on larger lattices), delocalized states (top).",
                         _save(fig, outdir, "fig3_power"),
                         {"c1": PAPER_C1, "c2": 1.0, "cells": int(cons.attrs.get("lattice_cells", 0)),
                          "stability tolerance": tol, "omega": _axis_text(cons.omega.values),
@@ -282,19 +282,24 @@ def fig5(outdir: Path, stores: dict, tol: float) -> FigureRecord:
     drv = sweep.open_atlas(stores["paper_fig5_driven"])
     panels = [(cons if c["gamma"] == 0 else drv, dict(branch=c["branch"], gamma=c["gamma"], h=c["h"])) for c in CASES]
     fig, drawn = plots.heatmap_figure(panels, tol=tol, labels="abc")
+    cells = int(cons.attrs.get("lattice_cells", 0))
+    verdict_cells = list(cons.attrs.get("verdict_cells", [cells]))
     fractions = []
     for c, d in zip(CASES, drawn):
         ok = np.isfinite(d.values)
-        fractions.append(f"({c['label']}) {d.stable[ok].mean():.0%} of the states stable" if ok.any() else "")
+        fs, un = int(d.hatched["finite_size"].sum()), int(d.hatched["unresolved"].sum())
+        fractions.append(f"({c['label']}) {d.stable[ok].mean():.0%} of the states stable, {fs} finite-size and "
+                         f"{un} unresolved instabilities" if ok.any() else "")
     return FigureRecord("fig5", "Fig. 5: max Re λ over (ω, c1)",
                         "Diverging colour scale centred at zero (blue stable, red unstable), symmetric-log beyond "
                         f"±{plots.SYMLOG_LINTHRESH:g}; black contour: the stability boundary; dashed: the analytic "
-                        "existence region 0 < ν_s < |c2 − c1|; grey: no state (light: below onset). Dots: the "
-                        "instability is carried by a bulk mode of the finite lattice (PHYSICS.md §5); slashes: "
+                        "existence region 0 < ν_s < |c2 − c1|; grey: no state (light: below onset). Dots: "
+                        f"finite-size instabilities (the verdict: unstable on {cells} cells, the growth rate falls "
+                        f"toward zero on {verdict_cells[1:]} cells, PHYSICS.md §5); crosses: unresolved; slashes: "
                         "delocalized states. " + "; ".join(fractions) + ".",
                         _save(fig, outdir, "fig5_heatmaps"),
                         {"omega": _axis_text(cons.omega.values), "c1": _axis_text(cons.c1.values),
-                         "cells": int(cons.attrs.get("lattice_cells", 0)), "stability tolerance": tol,
+                         "cells": cells, "verdict lattices (cells)": verdict_cells, "stability tolerance": tol,
                          "localization threshold": plots.LOCALIZATION_THRESHOLD},
                         [_rel(stores["paper_fig5_conservative"], outdir), _rel(stores["paper_fig5_driven"], outdir)],
                         {"panels": drawn})
