@@ -45,9 +45,10 @@ def test_hash_covers_the_atlas_not_the_run_settings():
     d["run"].update(store="elsewhere.zarr", retries=5, max_points=10**6)
     assert spec_hash(parse_spec(d)) == spec_hash(base)
     for section, key, value in [("lattice", "cells", 13), ("grid", "h", [0.06]), ("solver", "tol", 1e-9),
-                                ("run", "c1_per_unit", 1)]:
+                                ("run", "c1_per_unit", 1), ("verdict", "factors", [2]),
+                                ("verdict", "finite_size_ratio", 0.7)]:
         d = copy.deepcopy(SMALL_SPEC)
-        d[section][key] = value
+        d.setdefault(section, {})[key] = value
         assert spec_hash(parse_spec(d)) != spec_hash(base), key
     assert spec_hash(base) == hashlib.sha256(canonical_json(base, atlas_only=True).encode()).hexdigest()
 
@@ -141,6 +142,11 @@ MALFORMED = [
     ("c1-per-unit-zero", _set(SMALL_SPEC, "run.c1_per_unit", 0), "run.c1_per_unit"),
     ("chunking-impossible", _set(SMALL_SPEC, "run.c1_per_unit", 6), "run.c1_per_unit"),
     ("over-size-limit", _set(SMALL_SPEC, "run.max_points", 10), "run.max_points"),
+    ("verdict-factor-one", {**SMALL_SPEC, "verdict": {"factors": [1, 2]}}, "verdict.factors"),
+    ("verdict-factors-decreasing", {**SMALL_SPEC, "verdict": {"factors": [4, 2]}}, "verdict.factors"),
+    ("verdict-factor-float", {**SMALL_SPEC, "verdict": {"factors": [2.5]}}, "verdict.factors"),
+    ("verdict-ratio-above-one", {**SMALL_SPEC, "verdict": {"finite_size_ratio": 1.5}}, "verdict.finite_size_ratio"),
+    ("verdict-unknown-key", {**SMALL_SPEC, "verdict": {"cells": [100]}}, "verdict.cells"),
 ]
 
 
