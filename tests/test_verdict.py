@@ -42,6 +42,9 @@ def test_classify_closed_form_sequences(n0):
     # ~ N^-0.3: 0.81 per doubling, neither halving nor converging: the lattices do not settle it
     assert vd.classify([1e-3 * (50 / n) ** 0.3 for n in cells], cells, tol) == vd.UNRESOLVED
     assert vd.classify([1e-3, 1.5e-3, 2.25e-3], cells, tol) == vd.UNRESOLVED  # growing with N
+    # fell five-fold, then stalled: not settled; grew (the reference lattice underestimated it), then converged: real
+    assert vd.classify([1e-4, 2e-5, 2.1e-5], cells, tol) == vd.UNRESOLVED
+    assert vd.classify([5e-3, 1e-2, 1.02e-2], cells, tol) == vd.UNSTABLE
     assert vd.classify([1e-3, 4e-4, 0.0], cells, tol) == vd.FINITE_SIZE  # gone on the largest lattice
     assert vd.classify([1e-3, float("nan")], cells, tol) == vd.UNRESOLVED  # no state on the larger lattice
     assert vd.classify([1e-3], cells, tol) == vd.UNRESOLVED  # no larger lattice tried

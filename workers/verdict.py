@@ -71,7 +71,9 @@ class Criterion:
     ``converged_rtol``: a rate that changes by at most this fraction from one lattice to the next has converged:
     ``unstable``, and no larger lattice is computed. ``finite_size_ratio``: a ratio per doubling (of the last two
     lattices, :func:`per_doubling_ratio`) at or below it is ``finite_size``. ``unstable_ratio``: a ratio per
-    doubling in ``[unstable_ratio, 1 / unstable_ratio]`` is ``unstable``. Anything else is ``unresolved``.
+    doubling in ``[unstable_ratio, 1 / unstable_ratio]`` is ``unstable``, unless the rate fell by more than
+    ``finite_size_ratio`` per doubling from the reference lattice to the last one. Anything else is
+    ``unresolved``.
     """
 
     factors: tuple[int, ...] = (2, 4)
@@ -121,10 +123,15 @@ def classify(rates, cells, tol: float = STABILITY_TOL, criterion: Criterion = DE
         return early
     if len(rates) < 2:
         return UNRESOLVED
-    q = per_doubling_ratio(rates[-2], rates[-1], cells[len(rates) - 2], cells[len(rates) - 1])
+    k = len(rates) - 1
+    q = per_doubling_ratio(rates[-2], rates[-1], cells[k - 1], cells[k])
+    q_total = per_doubling_ratio(rates[0], rates[-1], cells[0], cells[k])
     if q <= criterion.finite_size_ratio:
         return FINITE_SIZE
-    if criterion.unstable_ratio <= q <= 1.0 / criterion.unstable_ratio:
+    # converged over the last doubling, and not after a fall (a rate that fell by more than finite_size_ratio per
+    # doubling overall and then stalls is not settled; one that grew and then converged is: the reference
+    # lattice underestimated a real rate)
+    if criterion.unstable_ratio <= q <= 1.0 / criterion.unstable_ratio and q_total > criterion.finite_size_ratio:
         return UNSTABLE
     return UNRESOLVED
 
