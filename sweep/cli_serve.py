@@ -73,7 +73,8 @@ def register(subparsers) -> None:
     p.add_argument("--max-points", type=int_at_least("--max-points", 0), default=d.max_points,
                    help=f"grid points of one campaign (default {d.max_points:,})")
     p.add_argument("--max-cells", type=int_at_least("--max-cells", 0), default=d.max_cells,
-                   help=f"lattice cells of one campaign (default {d.max_cells})")
+                   help=f"lattice cells of one campaign, the verdict's largest lattice included "
+                        f"(default {d.max_cells})")
     p.add_argument("--max-body-bytes", type=int_at_least("--max-body-bytes", 0), default=d.max_body_bytes,
                    help=f"size of a submitted spec (default {d.max_body_bytes})")
     p.add_argument("--cancel-timeout", type=_positive_float("--cancel-timeout"), default=d.cancel_timeout,

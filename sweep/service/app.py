@@ -336,6 +336,12 @@ def create_app(config: ServiceConfig) -> FastAPI:
             raise ProblemError(413, "Campaign too large", f"`lattice.cells` is {spec.lattice.cells}; the server allows "
                                f"at most {config.max_cells}", kind="too-many-cells",
                                errors=[{"field": "lattice.cells", "message": f"must be <= {config.max_cells}"}])
+        largest = spec.lattice.cells * max(spec.verdict.factors, default=1)
+        if largest > config.max_cells:  # the verdict's larger lattices are lattices too
+            raise ProblemError(413, "Campaign too large", f"`verdict.factors`: the largest lattice of the verdict has "
+                               f"{largest} cells; the server allows at most {config.max_cells}", kind="too-many-cells",
+                               errors=[{"field": "verdict.factors",
+                                        "message": f"cells x largest factor must be <= {config.max_cells}"}])
         h = spec_hash(spec)
         store = config.atlas_dir / f"{h}.zarr"
         spec = spec.with_store(os.fspath(store))
