@@ -92,6 +92,7 @@ def point_summary(state, verdict: int | None = None, lattices: list[dict] | None
     """
     from workers import closed_forms as cf
     from workers import verdict as vd
+    from workers.states import mode_region
     from workers.status import FLAGS
 
     names = {v: k for k, v in FLAGS.items()}
@@ -115,6 +116,12 @@ def point_summary(state, verdict: int | None = None, lattices: list[dict] | None
         "edge_amplitude": abs(state.psi[0]) if state.psi is not None else float("nan"),
         "localization": state.localization,
         "mode_localization": spec.mode_localization if spec is not None else float("nan"),
+        "mode_localization_right": state.mode_localization_right,
+        "leading_mode": (str(mode_region(spec.mode_localization, state.mode_localization_right)) or None
+                         if spec is not None else None),
+        # open chain: the splitting of its two edge modes (edge_modes_hybridized where nu_s <= 10 delta)
+        "edge_splitting": (cf.open_edge_splitting(state.c1, state.lattice.c2, state.lattice.cells)
+                           if state.lattice.boundary == "open" else None),
         "power_paper": float(cf.paper_power(state.nu, state.c1, state.lattice.c2)),
         # the exact onset law P = (c1^2 + c2^2) / (c2^2 - c1^2) nu (PHYSICS.md section 4) at this nu: a power
         "power_onset_law": cf.onset_slope(state.c1, state.lattice.c2) * state.nu,

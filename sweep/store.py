@@ -78,6 +78,8 @@ VARIABLE_ATTRS: dict[str, dict[str, Any]] = {
                           "units": "1",
                           "comment": "a diagnostic only: it does not tell a finite-size instability from a real one "
                                      "(PHYSICS.md section 5); the verdict does"},
+    "mode_localization_right": {"long_name": "fraction of the leading eigenmode's norm in the last quarter of the "
+                                             "lattice (the right edge)", "units": "1"},
     "newton_iterations": {"long_name": "Newton iterations of the last continuation step", "units": "1"},
     "residual": {"long_name": "max norm of the stationary residual", "units": "1"},
     "status": {"long_name": "status of the grid point", "units": "1", "flag_values": list(st.FLAG_VALUES),
