@@ -134,7 +134,8 @@ class Campaign:
             "omega": spec.axes["omega"],
             "solver": {"cells": spec.lattice.cells, "c2": spec.lattice.c2, "boundary": spec.lattice.boundary,
                        "method": spec.solver.method, "tol": spec.solver.tol, "max_iter": spec.solver.max_iter,
-                       "spectrum": spec.solver.spectrum, "audit_fraction": spec.solver.audit_fraction},
+                       "spectrum": spec.solver.spectrum, "audit_fraction": spec.solver.audit_fraction,
+                       "verdict": spec.verdict.model_dump(mode="json")},
         }
         self._bar = None
         self._last_progress = 0.0

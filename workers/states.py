@@ -52,6 +52,10 @@ VARIABLES = {
     "residual": "float64",
     "status": "int8",
     "spectrum_audit": "float64",  # |max Re lambda (spectrum method) - max Re lambda (dense)| at audited points
+    # the verdict and the growth rate on the largest lattice it used (workers.verdict; filled by workers.unit)
+    "verdict": "int8",
+    "max_re_lambda_large": "float64",
+    "cells_large": "int32",
 }
 
 

@@ -396,6 +396,12 @@ def create_app(config: ServiceConfig) -> FastAPI:
             raise ProblemError(413, "Campaign too large", f"`lattice.cells` is {spec.lattice.cells}; the server allows "
                                f"at most {config.max_cells}", kind="too-many-cells",
                                errors=[{"field": "lattice.cells", "message": f"must be <= {config.max_cells}"}])
+        largest = spec.lattice.cells * max(spec.verdict.factors, default=1)
+        if largest > config.max_cells:  # the verdict's larger lattices are lattices too
+            raise ProblemError(413, "Campaign too large", f"`verdict.factors`: the largest lattice of the verdict has "
+                               f"{largest} cells; the server allows at most {config.max_cells}", kind="too-many-cells",
+                               errors=[{"field": "verdict.factors",
+                                        "message": f"cells x largest factor must be <= {config.max_cells}"}])
         h = spec_hash(spec)
         store = config.atlas_dir / f"{h}.zarr"
         spec = spec.with_store(os.fspath(store))
@@ -677,14 +683,14 @@ def create_app(config: ServiceConfig) -> FastAPI:
     @router.get("/campaigns/{cid}/summary", response_model=m.Summary, responses=_responses(404, 409))
     async def summary(cid: str, user: UserDep,
                       tol: Annotated[float | None, Query(gt=0, lt=1, description="stability tolerance on max Re lambda "
-                                                  "(default 1e-8, as `sweep show`)")] = None) -> m.Summary:
+                                                  "(default: the atlas's, with its verdict, as `sweep show`)")]
+                      = None) -> m.Summary:
         from sweep.queries import STABILITY_TOL
 
         row = visible(cid, user)
         store = Path(row["store"])
         if not (store / "zarr.json").exists():
             raise ProblemError(409, "No atlas yet", f"campaign {cid} has not created its atlas yet", kind="no-atlas")
-        tol = STABILITY_TOL if tol is None else tol
         # the atlas changes only when a unit commits, and every commit is an event of a campaign of its
         # spec: the sum of their event numbers is the atlas version (one computation per version, shared
         # by every caller and every campaign of the spec)
@@ -701,7 +707,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
                 flight.add_done_callback(lambda _: summary_flights.pop((key, version), None))
             body = await asyncio.shield(flight)
             summary_cache.put(key, version, body)
-        head = json.dumps({"campaign_id": cid, "tol": tol})[:-1].encode()
+        head = json.dumps({"campaign_id": cid, "tol": STABILITY_TOL if tol is None else tol})[:-1].encode()
         return Response(head + b', "rows": ' + body + b"}", media_type="application/json")
 
     @router.get("/campaigns/{cid}/atlas", response_model=m.AtlasInfo, responses=_responses(404))
@@ -791,12 +797,12 @@ def create_app(config: ServiceConfig) -> FastAPI:
     return app
 
 
-def _summary_json(store: Path, tol: float, version: tuple) -> bytes:
+def _summary_json(store: Path, tol: float | None, version: tuple) -> bytes:
     from sweep.service.engine import summary_rows
 
     t0 = time.perf_counter()
     body = json.dumps(summary_rows(store, tol), allow_nan=False).encode()
-    log.info("summary of atlas %s (version %s, tol %g) computed in %.3f s", store.name[:12], version, tol,
+    log.info("summary of atlas %s (version %s, tol %s) computed in %.3f s", store.name[:12], version, tol,
              time.perf_counter() - t0)
     return body
 

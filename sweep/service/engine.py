@@ -237,32 +237,44 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
 
 
 # ---------------------------------------------------------------- read-outs
-def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
+def summary_rows(path: Path, tol: float | None = None) -> list[dict[str, Any]]:
     """The rows of ``sweep show --json``: per (branch, gamma, h), the numbers of :func:`sweep.queries.summary`.
 
-    The same definitions (PHYSICS.md section 5: stable iff status ok and ``max_re_lambda <= tol``; the
-    largest growth rate over (c1, omega) among the points with a state, the first one on ties), computed
-    here with numpy on the two arrays they need, each read once, whole, without dask (the xarray path
-    reads ``status`` three times and ``max_re_lambda`` twice through a dask graph of one task per chunk:
-    its cost grows with the units, about 7 ms per (branch, gamma, h) row). ``sweep show`` keeps the
-    xarray path; the service's tests check that the two agree row for row."""
+    The same definitions (:mod:`sweep.queries`: stable is the verdict ``stable`` at the atlas's tolerance, or
+    status ok and ``max_re_lambda <= tol`` for another ``tol``; the verdict counts; the largest growth rate
+    over (c1, omega) among the points with a state, the first one on ties), computed here with numpy on the
+    arrays they need, each read once, whole, without dask (the xarray path reads ``status`` three times and
+    ``max_re_lambda`` twice through a dask graph of one task per chunk: its cost grows with the units, about
+    7 ms per (branch, gamma, h) row). ``sweep show`` keeps the xarray path; the service's tests check that
+    the two agree row for row."""
     import xarray as xr
 
     from sweep.plan import DIMS
+    from sweep.queries import atlas_tolerance
     from sweep.storage import location
     from workers import status as st
+    from workers import verdict as vd
 
     ds = xr.open_zarr(location(path).zarr_store(read_only=True), consolidated=True, chunks=None)
+    has_verdict = "verdict" in ds.data_vars
+    use_verdict = has_verdict and (tol is None or tol == atlas_tolerance(ds))
+    tol = atlas_tolerance(ds) if tol is None else tol
     status = ds["status"].transpose(*DIMS).values
     lam = ds["max_re_lambda"].transpose(*DIMS).values
     nb, ng, nh, nc, no = status.shape
     status, lam = status.reshape(nb, ng, nh, nc * no), lam.reshape(nb, ng, nh, nc * no)
+    verdict = ds["verdict"].transpose(*DIMS).values.reshape(nb, ng, nh, nc * no) if has_verdict else None
     ok = status == st.OK
     states = ok.sum(-1)
     computed = (status != st.NOT_COMPUTED).sum(-1)
     failed = (status == st.FAILED).sum(-1)
-    with np.errstate(invalid="ignore"):
-        stable = (ok & (lam <= tol)).sum(-1)
+    if use_verdict:
+        stable = (ok & (verdict == vd.STABLE)).sum(-1)
+    else:
+        with np.errstate(invalid="ignore"):
+            stable = (ok & (lam <= tol)).sum(-1)
+    counts = {name: ((verdict == vd.FLAGS[name]).sum(-1) if has_verdict else None)
+              for name in ("unstable", "finite_size", "unresolved")}
     lam_ok = np.where(ok, lam, np.nan)
     valid = ~np.isnan(lam_ok).all(-1)
     idx = np.where(np.isnan(lam_ok), -np.inf, lam_ok).argmax(-1)
@@ -281,6 +293,7 @@ def summary_rows(path: Path, tol: float) -> list[dict[str, Any]]:
                      "points": int(nc * no), "computed": int(computed[i]), "states": int(states[i]),
                      "failed": int(failed[i]),
                      "stable_fraction": float(stable[i] / states[i]) if states[i] else None,
+                     **{k: (None if v is None else int(v[i])) for k, v in counts.items()},
                      "max_re_lambda": num(best[i]) if has else None,
                      "omega_at": float(omega[idx[i] % no]) if has else None,
                      "c1_at": float(c1[idx[i] // no]) if has else None})
