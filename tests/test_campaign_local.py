@@ -58,7 +58,8 @@ def test_atlas_dims_variables_attributes_and_flags(finished):
     for name, dtype in VARIABLES.items():
         if np.dtype(dtype).kind == "f":
             assert np.isnan(ds[name].values[status != st.OK]).all(), name
-            if name not in ("power_paper", "spectrum_audit", "max_re_lambda_large"):  # NaN outside validity / not audited / not needed
+            # NaN outside its validity / where not audited / where no larger lattice was needed
+            if name not in ("power_paper", "spectrum_audit", "max_re_lambda_large"):
                 assert np.isfinite(ds[name].values[status == st.OK]).all(), name
 
 
