@@ -28,11 +28,12 @@ import numpy as np
 
 from workers import boundaries as wb
 from workers import status as st
+from workers import verdict as vd
 
 __all__ = ["UNSTABLE_TOL", "METHOD", "classes", "options_doc", "options_hash", "panel_problem", "panel_table",
            "combine", "trace_unit", "crossings", "summary_rows", "POINT_VARIABLES", "CURVE_VARIABLES"]
 
-UNSTABLE_TOL = 1e-8  # max Re lambda above this: unstable (until the verdict variable says it per point)
+UNSTABLE_TOL = vd.STABILITY_TOL  # an atlas without a verdict: max Re lambda above the one tolerance is unstable
 METHOD = ("crossings of max Re lambda = 0 solved on every grid edge whose ends differ (Brent on max Re lambda, "
           "bisection of the class when Gamma = 0), states by Newton from the atlas's grid states, joined by "
           "marching squares, refined on chord bisectors; folds by the Moore-Spence system")
@@ -40,9 +41,9 @@ POINT_VARIABLES = ("curve_index", "branch", "gamma", "h", "kind", "omega", "c1",
                    "residual")
 CURVE_VARIABLES = ("curve_branch", "curve_gamma", "curve_h", "curve_kind", "closed", "start", "end", "n_points",
                    "seed_omega", "seed_c1")
-# the verdict variable's pinned flags (the verdict issue): 0 not_computed, 1 stable, 2 unstable, 3 finite_size,
-# 4 unresolved, 5 no_state
-_VERDICT_CLASS = {1: wb.CLASS_STABLE, 2: wb.CLASS_UNSTABLE, 3: wb.CLASS_FINITE_SIZE, 4: wb.CLASS_OTHER}
+# the verdict (workers.verdict) -> the tracing's grid classes
+_VERDICT_CLASS = {vd.STABLE: wb.CLASS_STABLE, vd.UNSTABLE: wb.CLASS_UNSTABLE, vd.FINITE_SIZE: wb.CLASS_FINITE_SIZE,
+                  vd.UNRESOLVED: wb.CLASS_OTHER}
 
 
 def _flags(codes: dict[str, int]) -> dict[str, Any]:
