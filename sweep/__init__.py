@@ -40,12 +40,18 @@ def resume(store, *, workers: int | None = None, scheduler: str | None = None, p
                            cluster_config=cluster).store
 
 
-def open_atlas(store) -> xarray.Dataset:
+def open_atlas(store, *, server: str | None = None, token: str | None = None) -> xarray.Dataset:
     """The atlas as a plain xarray Dataset, read lazily (the same as ``xarray.open_zarr(store)``).
 
     ``store``: a local path or a URL (``s3://bucket/atlas.zarr``; credentials and endpoint from the
-    standard environment, e.g. AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL).
+    standard environment, e.g. AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL). With
+    ``server`` (a ``sweep serve`` URL), ``store`` is a campaign id, read over HTTP with ``token`` (default
+    ``$SWEEP_TOKEN`` or the file named by ``$SWEEP_TOKEN_FILE``).
     """
+    if server is not None:
+        from sweep.service.atlas_http import open_remote_atlas
+
+        return open_remote_atlas(str(store), server=server, token=token)
     from sweep.store import open_dataset
 
     return open_dataset(store)

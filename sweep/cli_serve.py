@@ -139,6 +139,18 @@ def register(subparsers) -> None:
     _client_options(p)
     p.set_defaults(func=_priority)
 
+    p = subparsers.add_parser("open", help="open a campaign's atlas over HTTP (lazily) and print it")
+    p.add_argument("id", metavar="ID")
+    _client_options(p)
+    p.set_defaults(func=_open)
+
+    p = subparsers.add_parser("fetch", help="copy a campaign's atlas to a local zarr store (resumable, verified)")
+    p.add_argument("id", metavar="ID")
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="the local store (e.g. atlas.zarr)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _client_options(p)
+    p.set_defaults(func=_fetch)
+
 
 # ---------------------------------------------------------------- the service
 def _open_db(args):
@@ -419,3 +431,38 @@ def _priority(args) -> int:
         raise InputError(f"`PRIORITY` must be from -100 to 100 (got {args.priority})")
     return _request(args, "PATCH", f"/campaigns/{args.id}", f"priority set to {args.priority}",
                     json={"priority": args.priority})
+
+
+def _open(args) -> int:
+    from sweep.service.atlas_http import atlas_url, open_remote_atlas
+    from sweep.service.client import ServiceError, resolve_server
+
+    try:
+        ds = open_remote_atlas(args.id, server=args.server, token_file=args.token_file)
+    except ServiceError as exc:
+        return _client_error(exc)
+    url = atlas_url(resolve_server(args.server), args.id)
+    if args.json:
+        print(json.dumps({"url": url, "dims": dict(ds.sizes), "data_vars": sorted(ds.data_vars)}))
+    else:
+        print(ds)
+        print(f"\nin Python: sweep.open_atlas({args.id!r}, server={resolve_server(args.server)!r})", file=sys.stderr)
+    return 0
+
+
+def _fetch(args) -> int:
+    from sweep.service.atlas_http import fetch_atlas
+    from sweep.service.client import ServiceError
+
+    try:
+        res = fetch_atlas(args.id, args.output, server=args.server, token_file=args.token_file,
+                          progress=not args.no_progress and sys.stderr.isatty())
+    except ServiceError as exc:
+        return _client_error(exc)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        note = "" if res["complete"] else " (the campaign has not finished: run again later for the rest)"
+        print(f"{args.output}: {res['fetched']} of {res['files']} files fetched ({res['bytes']:,} bytes), "
+              f"{res['skipped']} already there and verified{note}", file=sys.stderr)
+    return 0

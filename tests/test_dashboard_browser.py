@@ -1,0 +1,244 @@
+"""The dashboard (issue 15) in a real headless Chromium driven by Playwright, against a real `sweep serve`.
+
+Log in with a token (kept in sessionStorage: not in the URL, no cookie), submit a small campaign through
+the API, watch the page's progress reach 100 %, then check the heatmap against the atlas on disk: one drawn
+cell per committed point, the most stable point blue and the most unstable red (RdBu_r centred at zero),
+below-onset points (nu_s = omega - s chi <= 0, eq:nu_s_def) light grey, and the hover text of a cell
+carrying the atlas's numbers. A failed-points fixture (a unit committed as failed, as the driver does
+when a task keeps failing) turns its points mid grey with status ``failed``; a cancelled campaign
+resubmitted from the page's button resumes and reaches 100 %. Screenshots go to the test's tmp directory
+on failure. Without Chromium (or Playwright) the tests skip locally and fail when ``CI=true``.
+"""
+
+import contextlib
+import os
+import re
+import shutil
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from tests.test_service_support import Service, add_token, tiny_spec, wait_state, wait_units
+from workers import closed_forms as cf
+from workers import status as st
+
+pytestmark = [pytest.mark.slow]
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+INSTALL = "apt-get install -y chromium (and pip install playwright; never `playwright install`)"
+
+
+def _chromium() -> str | None:
+    for path in ("/usr/bin/chromium", shutil.which("chromium") or "", shutil.which("chromium-browser") or ""):
+        if path and os.access(path, os.X_OK):
+            return path
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser():
+    exe = _chromium()
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        sync_playwright = None
+    if exe is None or sync_playwright is None:
+        what = "no Chromium found" if exe is None else "the playwright package is missing"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"{what}: the browser test must run in CI ({INSTALL})")
+        pytest.skip(f"{what}; install with: {INSTALL}")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    state = tmp_path_factory.mktemp("dashboard-state")
+    service = Service(state, "--workers", "1", "--max-running", "2")
+    service.alice = add_token(state, "alice")
+    try:
+        service.start(timeout=300)
+        yield service
+    finally:
+        service.stop()
+
+
+@pytest.fixture
+def page(browser, svc, tmp_path):
+    """A fresh page; a test body runs inside ``with shots(pg):`` so that a failure saves a screenshot."""
+    context = browser.new_context(viewport={"width": 1300, "height": 1000})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.errors, pg.out = errors, tmp_path
+    pg.set_default_timeout(60_000)
+    try:
+        yield pg
+    finally:
+        context.close()
+
+
+@contextlib.contextmanager
+def shots(pg):
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(Exception):
+            pg.screenshot(path=os.fspath(pg.out / "failure.png"), full_page=True)
+            print(f"screenshot of the failure: {pg.out / 'failure.png'}")
+        raise
+
+
+def login(pg, svc) -> None:
+    pg.goto(f"{svc.url}/ui")
+    pg.fill("#token", svc.alice)
+    pg.click("#login-form button")
+    pg.wait_for_selector("#list:not([hidden])")
+    assert pg.evaluate("sessionStorage.getItem('sweep-token')") == svc.alice
+    assert pg.evaluate("document.cookie") == ""
+    assert svc.alice not in pg.url
+
+
+def wait_done(pg, cid: str, timeout_ms: int = 900_000) -> None:
+    pg.wait_for_function("id => { const p = document.getElementById('c-progress');"
+                         " return p && p.dataset.state === 'succeeded' && p.textContent.includes('(100 %)'); }",
+                         arg=cid, timeout=timeout_ms)
+
+
+def cells(pg) -> list[dict]:
+    return pg.eval_on_selector_all("rect.cell", "rs => rs.map(r => ({omega: +r.dataset.omega, c1: +r.dataset.c1, "
+                                   "fill: r.getAttribute('fill'), status: r.dataset.status, "
+                                   "panel: r.ownerSVGElement.dataset.branch}))")
+
+
+def rgb(hex_colour: str) -> tuple[int, int, int]:
+    return tuple(int(hex_colour[i:i + 2], 16) for i in (1, 3, 5))
+
+
+def numbers(text: str) -> dict[str, float | str]:
+    out: dict[str, float | str] = {}
+    for key, value in re.findall(r"(ω|c1|max Re λ|Im λ|power|verdict|status) = (\S+)", text):
+        try:
+            out[key] = float(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+def atlas_of(c, cid: str) -> xr.Dataset:
+    return xr.open_zarr(c.get(f"/campaigns/{cid}/atlas").json()["path"]).load()
+
+
+def hover(pg, branch: int, omega: float, c1: float) -> dict:
+    sel = f'svg[data-branch="{branch}"] rect.cell[data-omega="{omega!r}"][data-c1="{c1!r}"]'
+    pg.hover(sel)
+    pg.wait_for_selector("#tip:not([hidden])")
+    return numbers(pg.inner_text("#tip"))
+
+
+def test_login_progress_and_the_heatmap_match_the_atlas(page, svc):
+    pg, c = page, svc.client(svc.alice)
+    with shots(pg):
+        login(pg, svc)
+        cid = c.post("/campaigns", json=tiny_spec(cells=9)).json()["id"]
+        pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"]')  # the list picks it up live
+        pg.click(f'#campaigns tr[data-id="{cid}"] a')
+        wait_done(pg, cid)
+        ds = atlas_of(c, cid)
+        committed = int((ds.status.values != st.NOT_COMPUTED).sum())
+        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {committed}")
+        drawn = cells(pg)
+        assert len(drawn) == committed == ds.status.size
+        ok = ds.status == st.OK
+        v = ds.max_re_lambda.where(ok)
+        assert np.isfinite(v.values).any(), "the tiny grid has states"
+        stable = v.where(v == v.min(), drop=True)
+        unstable = v.where(v == v.max(), drop=True)
+        by_key = {(int(d["panel"]), d["omega"], d["c1"]): d for d in drawn}
+        for pt, want in ((stable, "blue"), (unstable, "red")):
+            b, w, c1 = int(pt.branch[0]), float(pt.omega[0]), float(pt.c1[0])
+            value = float(pt.values.ravel()[np.isfinite(pt.values.ravel())][0])
+            r, _, bl = rgb(by_key[(b, w, c1)]["fill"])
+            if want == "blue":
+                assert value < 0 and bl > r + 40, (value, by_key[(b, w, c1)])
+            else:
+                if value > 1e-6:  # an unstable point exists on this grid
+                    assert r > bl + 40, (value, by_key[(b, w, c1)])
+            tip = hover(pg, b, w, c1)
+            point = ds.sel(branch=b, omega=w, c1=c1).isel(gamma=0, h=0)
+            assert tip["ω"] == pytest.approx(w, rel=1e-12) and tip["c1"] == pytest.approx(c1, rel=1e-12)
+            assert tip["max Re λ"] == pytest.approx(float(point.max_re_lambda), rel=1e-5)
+            assert tip["Im λ"] == pytest.approx(float(point.leading_imag), rel=1e-5, abs=1e-300)
+            assert tip["power"] == pytest.approx(float(point.power), rel=1e-5)
+            assert tip["status"] == "ok"
+        # below onset (closed form nu_s <= 0): light grey, the colour of `sweep plot`
+        g, h = float(ds.gamma[0]), float(ds.h[0])
+        below = [d for d in drawn if cf.nu_of_omega(d["omega"], h, g, int(d["panel"])) <= 0]
+        assert below and all(d["fill"] == "#cccccc" and d["status"] == "below_onset" for d in below)
+        assert pg.locator("#summary tbody tr").count() == ds.sizes["branch"]
+        assert pg.locator("#events li").count() > 0
+        assert not pg.errors, pg.errors
+
+
+def test_failed_points_are_drawn_as_failed(page, svc):
+    from sweep.plan import make_plan
+    from sweep.spec import parse_spec
+    from sweep.store import write_failed
+
+    pg, c = page, svc.client(svc.alice)
+    with shots(pg):
+        spec = tiny_spec(cells=8)
+        cid = c.post("/campaigns", json=spec).json()["id"]
+        wait_state(c, cid, ["succeeded"], timeout=900)
+        path = c.get(f"/campaigns/{cid}/atlas").json()["path"]
+        plan = make_plan(parse_spec({**spec, "run": {**spec["run"], "store": path}}))
+        unit = next(plan.units())
+        n_failed = plan.points(unit)
+        write_failed(path, unit)  # the fixture: the first unit committed as failed, as the driver leaves it
+        ds = atlas_of(c, cid)
+        assert (ds.status.values == st.FAILED).sum() == n_failed
+        login(pg, svc)
+        pg.goto(f"{svc.url}/ui#/c/{cid}")
+        wait_done(pg, cid)
+        pg.wait_for_function(f"document.querySelectorAll('rect.cell[data-status=\"failed\"]').length === {n_failed}")
+        drawn = [d for d in cells(pg) if d["status"] == "failed"]
+        assert {d["fill"] for d in drawn} == {"#737373"}  # mid grey: no state
+        d = drawn[0]
+        tip = hover(pg, int(d["panel"]), d["omega"], d["c1"])
+        assert tip["status"] == "failed" and tip["max Re λ"] == "—"
+        summary_failed = pg.eval_on_selector_all("#summary tbody tr", "rs => rs.map(r => +r.children[6].textContent)")
+        assert sum(summary_failed) == n_failed
+
+
+def test_a_cancelled_campaign_resumed_from_the_page_reaches_100(page, svc):
+    pg, c = page, svc.client(svc.alice)
+    with shots(pg):
+        spec = tiny_spec(cells=12, c1={"start": 0.15, "stop": 0.75, "num": 4}, omega={"start": -0.1, "stop": 0.6,
+                                                                                        "num": 8})
+        spec["run"].update(c1_per_unit=1, window=1)
+        cid = c.post("/campaigns", json=spec).json()["id"]
+        login(pg, svc)
+        pg.goto(f"{svc.url}/ui#/c/{cid}")
+        wait_units(c, cid, 1, timeout=900)
+        pg.click("#c-cancel")
+        row = wait_state(c, cid, ["cancelled", "succeeded"], timeout=900)
+        pg.wait_for_function("s => document.getElementById('c-progress').dataset.state === s", arg=row["state"])
+        done_before = row["progress"]["points_done"]
+        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {done_before}")
+        if row["state"] == "cancelled":
+            pg.fill("#c-priority", "5")
+            pg.click("#c-priority-set")
+            pg.wait_for_selector("#c-action-msg:has-text('priority set')")
+            assert c.get(f"/campaigns/{cid}").json()["priority"] == 5
+            pg.click("#c-resubmit")
+        wait_done(pg, cid)
+        total = c.get(f"/campaigns/{cid}").json()["progress"]["points_total"]
+        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {total}")
+        assert c.get(f"/campaigns/{cid}").json()["runs"] >= (2 if row["state"] == "cancelled" else 1)
+        assert not pg.errors, pg.errors

@@ -1,0 +1,232 @@
+"""The atlas over HTTP (issue 15): ``xr.open_zarr`` on ``/v1/campaigns/{id}/zarr`` against a real `sweep serve`.
+
+The reads over HTTP happen in a second process started in its own empty working directory with no path
+of the service (only the URL and the token): its atlas must be identical to the one on disk, for a
+finished campaign and for one that is running (committed units there, the others ``status`` 0). Another
+user's token gets 404 on every key; no key reaches outside the store (``..``, encoded slashes, hidden
+files, symlinks). ``sweep fetch`` copies the atlas, verified, and resumes after a damaged copy.
+"""
+
+import base64
+import json
+import os
+import pickle
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import xarray as xr
+
+from tests.test_service_support import Service, add_token, child_env, tiny_spec, wait_state, wait_units
+
+READER = """
+import base64, os, pickle, sys
+import xarray as xr
+url, token = sys.argv[1], os.environ["READER_TOKEN"]
+ds = xr.open_zarr(url, storage_options={"headers": {"Authorization": f"Bearer {token}"}})
+assert os.getcwd() == sys.argv[2]
+sys.stdout.write(base64.b64encode(pickle.dumps(ds.load())).decode())
+"""
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    state = tmp_path_factory.mktemp("atlas-http-state")
+    service = Service(state, "--workers", "1", "--max-running", "2")
+    service.alice = add_token(state, "alice")
+    service.bob = add_token(state, "bob")
+    try:
+        service.start(timeout=300)
+        yield service
+    finally:
+        service.stop()
+
+
+def remote_read(svc, cid: str, tmp_path: Path) -> xr.Dataset:
+    """The atlas read over HTTP by a second process in an empty directory of its own."""
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir(exist_ok=True)
+    env = child_env(READER_TOKEN=svc.alice)
+    env.pop("PYTHONPATH", None)  # it needs xarray, zarr and fsspec only, not this checkout
+    out = subprocess.run([sys.executable, "-c", READER, f"{svc.url}/v1/campaigns/{cid}/zarr", os.fspath(cwd)],
+                         cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return pickle.loads(base64.b64decode(out.stdout))
+
+
+def disk_read(path: str) -> xr.Dataset:
+    return xr.open_zarr(path).load()
+
+
+def submit(c: httpx.Client, spec: dict) -> str:
+    r = c.post("/campaigns", json=spec)
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+@pytest.fixture(scope="module")
+def finished(svc):
+    c = svc.client(svc.alice)
+    cid = submit(c, tiny_spec(cells=11))
+    row = wait_state(c, cid, ["succeeded"], timeout=600)
+    return cid, c.get(f"/campaigns/{cid}/atlas").json()["path"], row
+
+
+def test_a_finished_atlas_over_http_is_identical_to_the_one_on_disk(svc, finished, tmp_path):
+    cid, path, _ = finished
+    remote = remote_read(svc, cid, tmp_path)
+    disk = disk_read(path)
+    xr.testing.assert_identical(remote[list(disk.data_vars)], disk[list(disk.data_vars)])
+    xr.testing.assert_identical(remote, disk)
+    assert (remote.status.values != 0).all()
+
+
+def test_a_running_atlas_over_http_shows_the_committed_units(svc, tmp_path):
+    c = svc.client(svc.alice)
+    spec = tiny_spec(cells=24, c1={"start": 0.15, "stop": 0.75, "num": 6}, omega={"start": -0.1, "stop": 0.6,
+                                                                                     "num": 12})
+    spec["run"].update(c1_per_unit=1, window=1)  # one unit of 24 points in flight at a time: a run of a while
+    cid = submit(c, spec)
+    wait_units(c, cid, 1, timeout=600)
+    path = c.get(f"/campaigns/{cid}/atlas").json()["path"]
+    for _attempt in range(5):  # a unit may commit between the two reads: read again until both sides agree
+        before = disk_read(path)
+        remote = remote_read(svc, cid, tmp_path)
+        after = disk_read(path)
+        if before.identical(after):
+            break
+    else:
+        pytest.fail("the atlas changed during every one of 5 read pairs")
+    state = c.get(f"/campaigns/{cid}").json()["state"]
+    xr.testing.assert_identical(remote[list(after.data_vars)], after[list(after.data_vars)])
+    status = remote.status.values
+    if state == "running":
+        assert (status == 0).any() and (status != 0).any(), "a running campaign has committed and pending units"
+    c.post(f"/campaigns/{cid}/cancel")
+    wait_state(c, cid, ["cancelled", "succeeded"], timeout=600)
+
+
+def test_another_users_token_gets_404_and_no_token_401(svc, finished):
+    cid, _, _ = finished
+    bob = svc.client(svc.bob)
+    for key in ("", "/zarr.json", "/status/zarr.json", "/status/c/0/0/0/0/0"):
+        assert bob.get(f"/campaigns/{cid}/zarr{key}").status_code == 404
+    assert bob.get(f"/campaigns/{cid}/heatmap").status_code == 404
+    assert httpx.get(f"{svc.url}/v1/campaigns/{cid}/zarr/zarr.json").status_code == 401
+    with pytest.raises(FileNotFoundError):  # the same through zarr: bob cannot open it
+        xr.open_zarr(f"{svc.url}/v1/campaigns/{cid}/zarr",
+                     storage_options={"headers": {"Authorization": f"Bearer {svc.bob}"}})
+
+
+def _raw_get(svc, target: str, token: str) -> int:
+    """A GET with the request target sent exactly as given (no client-side normalisation of .. or %2F)."""
+    with socket.create_connection(("127.0.0.1", svc.port), timeout=30) as s:
+        s.sendall(f"GET {target} HTTP/1.1\r\nHost: 127.0.0.1:{svc.port}\r\nAuthorization: Bearer {token}\r\n"
+                  f"Connection: close\r\n\r\n".encode())
+        head = b""
+        while b"\r\n" not in head:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            head += chunk
+    return int(head.split(b" ", 2)[1])
+
+
+def test_no_path_outside_the_store_is_reachable(svc, finished, tmp_path):
+    cid, path, _ = finished
+    store = Path(path)
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not part of any atlas")
+    (store / "link.json").symlink_to(secret)
+    (store / "status" / "linkdir").symlink_to(tmp_path, target_is_directory=True)
+    base = f"/v1/campaigns/{cid}/zarr"
+    assert _raw_get(svc, f"{base}/zarr.json", svc.alice) == 200
+    for target in (f"{base}/../../../../etc/passwd", f"{base}/status/../../zarr.json", f"{base}/..%2f..%2fzarr.json",
+                   f"{base}/status%2fzarr.json", f"{base}/%2e%2e/%2e%2e/etc/passwd", f"{base}/.sweep-lock.json",
+                   f"{base}/.sweep-progress.json", f"{base}/link.json", f"{base}/status/linkdir/secret.txt",
+                   f"{base}/status", f"{base}//etc/passwd", f"{base}/status\\zarr.json", f"{base}/%00"):
+        assert _raw_get(svc, target, svc.alice) in (400, 404), target
+    keys = {f["key"] for f in svc.client(svc.alice).get(f"/campaigns/{cid}/zarr").json()["files"]}
+    assert "zarr.json" in keys and not any("link" in k or k.startswith(".") for k in keys)
+
+
+def test_caching_headers_and_byte_ranges(svc, finished):
+    cid, path, _ = finished
+    c = svc.client(svc.alice)
+    chunk = next(f for f in c.get(f"/campaigns/{cid}/zarr").json()["files"] if f["key"].startswith("power/c/"))
+    data = (Path(path) / chunk["key"]).read_bytes()
+    r = c.get(f"/campaigns/{cid}/zarr/{chunk['key']}")
+    assert r.content == data and r.headers["etag"].strip('"') == chunk["sha256"]
+    assert "immutable" in r.headers["cache-control"]  # a campaign that succeeded: nothing rewrites its chunks
+    meta = c.get(f"/campaigns/{cid}/zarr/zarr.json")
+    assert "no-cache" in meta.headers["cache-control"] and json.loads(meta.content) == json.loads(
+        (Path(path) / "zarr.json").read_text())
+    assert c.get(f"/campaigns/{cid}/zarr/{chunk['key']}", headers={"If-None-Match": r.headers["etag"]}
+                 ).status_code == 304
+    part = c.get(f"/campaigns/{cid}/zarr/{chunk['key']}", headers={"Range": "bytes=2-5"})
+    assert part.status_code == 206 and part.content == data[2:6]
+    assert part.headers["content-range"] == f"bytes 2-5/{len(data)}"
+    tail = c.get(f"/campaigns/{cid}/zarr/{chunk['key']}", headers={"Range": "bytes=-3"})
+    assert tail.status_code == 206 and tail.content == data[-3:]
+    assert c.get(f"/campaigns/{cid}/zarr/{chunk['key']}", headers={"Range": f"bytes={len(data)}-"}
+                 ).status_code == 416
+
+
+def test_sweep_fetch_copies_verifies_and_resumes(svc, finished, tmp_path):
+    cid, path, _ = finished
+    token_file = tmp_path / "token"
+    token_file.write_text(svc.alice)
+    out = tmp_path / "copy.zarr"
+    cmd = [sys.executable, "-m", "sweep.cli", "fetch", cid, "-o", os.fspath(out), "--server", svc.url,
+           "--token-file", os.fspath(token_file), "--json"]
+    env = child_env(PYTHONPATH=os.getcwd())
+    first = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    res = json.loads(first.stdout)
+    assert res["fetched"] == res["files"] > 0 and res["complete"]
+    xr.testing.assert_identical(disk_read(os.fspath(out)), disk_read(path))
+    # damage one chunk and remove another: a second run fetches exactly those two
+    chunks = sorted(p for p in (out / "max_re_lambda" / "c").rglob("*") if p.is_file())
+    chunks[0].write_bytes(b"garbage")
+    chunks[-1].unlink()
+    second = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert json.loads(second.stdout)["fetched"] == 2
+    xr.testing.assert_identical(disk_read(os.fspath(out)), disk_read(path))
+    # `sweep open` reads the same atlas lazily
+    opened = subprocess.run([sys.executable, "-m", "sweep.cli", "open", cid, "--server", svc.url, "--token-file",
+                             os.fspath(token_file), "--json"], cwd=tmp_path, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert opened.returncode == 0, opened.stderr
+    info = json.loads(opened.stdout)
+    assert set(info["data_vars"]) == set(disk_read(path).data_vars)
+    assert info["dims"] == {k: int(v) for k, v in disk_read(path).sizes.items()}
+    bob_file = tmp_path / "bob"
+    bob_file.write_text(svc.bob)
+    denied = subprocess.run([*cmd[:-3], os.fspath(bob_file)], cwd=tmp_path, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert denied.returncode == 1 and "404" in denied.stderr
+
+
+def test_the_heatmap_endpoint_matches_the_atlas(svc, finished):
+    cid, path, _ = finished
+    hm = svc.client(svc.alice).get(f"/campaigns/{cid}/heatmap").json()
+    ds = disk_read(path)
+    assert hm["points_drawn"] == int((ds.status.values != 0).sum())
+    for p in hm["panels"]:
+        sl = ds.sel(branch=p["branch"], gamma=p["gamma"], h=p["h"])
+        for cell in p["cells"]:
+            pt = sl.sel(omega=cell["omega"], c1=cell["c1"])
+            v = float(pt.max_re_lambda)
+            if np.isfinite(v):
+                assert cell["max_re_lambda"] == pytest.approx(v, rel=1e-12, abs=0)
+                # RdBu_r: blue (b > r) where max Re lambda < 0, red where > 0 (the norm is centred at zero)
+                r, b = int(cell["colour"][1:3], 16), int(cell["colour"][5:7], 16)
+                if abs(v) > 1e-3:
+                    assert (b > r) == (v < 0), (cell, v)
+            else:
+                assert cell["max_re_lambda"] is None
