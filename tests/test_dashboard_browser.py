@@ -136,8 +136,9 @@ def atlas_of(c, cid: str) -> xr.Dataset:
 
 
 def hover(pg, branch: int, omega: float, c1: float) -> dict:
-    sel = f'svg[data-branch="{branch}"] rect.cell[data-omega="{omega!r}"][data-c1="{c1!r}"]'
-    pg.hover(sel)
+    cell = pg.evaluate_handle("([b, w, c]) => [...document.querySelectorAll(`svg[data-branch='${b}'] rect.cell`)]"
+                              ".find(r => +r.dataset.omega === w && +r.dataset.c1 === c)", [branch, omega, c1])
+    cell.as_element().hover()
     pg.wait_for_selector("#tip:not([hidden])")
     return numbers(pg.inner_text("#tip"))
 

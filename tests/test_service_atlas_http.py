@@ -21,7 +21,11 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from sweep.plan import make_plan
+from sweep.spec import parse_spec
 from tests.test_service_support import Service, add_token, child_env, tiny_spec, wait_state, wait_units
+
+pytestmark = [pytest.mark.slow]
 
 READER = """
 import base64, os, pickle, sys
@@ -93,19 +97,26 @@ def test_a_running_atlas_over_http_shows_the_committed_units(svc, tmp_path):
     cid = submit(c, spec)
     wait_units(c, cid, 1, timeout=600)
     path = c.get(f"/campaigns/{cid}/atlas").json()["path"]
-    for _attempt in range(5):  # a unit may commit between the two reads: read again until both sides agree
-        before = disk_read(path)
-        remote = remote_read(svc, cid, tmp_path)
-        after = disk_read(path)
-        if before.identical(after):
-            break
-    else:
-        pytest.fail("the atlas changed during every one of 5 read pairs")
-    state = c.get(f"/campaigns/{cid}").json()["state"]
-    xr.testing.assert_identical(remote[list(after.data_vars)], after[list(after.data_vars)])
-    status = remote.status.values
-    if state == "running":
-        assert (status == 0).any() and (status != 0).any(), "a running campaign has committed and pending units"
+    before = disk_read(path)
+    remote = remote_read(svc, cid, tmp_path)  # units go on committing meanwhile: compare unit by unit
+    after = disk_read(path)
+    plan = make_plan(parse_spec({**spec, "run": {**spec["run"], "store": path}}))
+    names = list(after.data_vars)
+    committed = 0
+    for unit in plan.units():
+        region = unit.region
+        seen = remote.status.isel(region).values
+        if (seen != 0).all():  # committed: identical to the disk (a committed unit is never rewritten)
+            xr.testing.assert_identical(remote[names].isel(region), after[names].isel(region))
+            committed += 1
+        else:  # not committed when the remote read it: all not_computed, and not committed before it
+            assert (seen == 0).all(), unit
+            assert (before.status.isel(region).values == 0).all(), unit
+    assert committed >= int((before.status.values != 0).sum()) // plan.points(next(plan.units()))
+    assert committed >= 1
+    if (after.status.values == 0).any():
+        assert committed < plan.n_units, "a running campaign: some units are not computed over HTTP either"
+    xr.testing.assert_identical(remote.coords.to_dataset(), after.coords.to_dataset())
     c.post(f"/campaigns/{cid}/cancel")
     wait_state(c, cid, ["cancelled", "succeeded"], timeout=600)
 
@@ -207,7 +218,7 @@ def test_sweep_fetch_copies_verifies_and_resumes(svc, finished, tmp_path):
     assert info["dims"] == {k: int(v) for k, v in disk_read(path).sizes.items()}
     bob_file = tmp_path / "bob"
     bob_file.write_text(svc.bob)
-    denied = subprocess.run([*cmd[:-3], os.fspath(bob_file)], cwd=tmp_path, env=env, capture_output=True,
+    denied = subprocess.run([*cmd[:-2], os.fspath(bob_file), "--json"], cwd=tmp_path, env=env, capture_output=True,
                             text=True, timeout=300)
     assert denied.returncode == 1 and "404" in denied.stderr
 
