@@ -44,11 +44,11 @@ def fill(spec: dict, path: str) -> int:
     rng = np.random.default_rng(5)
     for unit in plan.units():
         arrays = failed_arrays((unit.c1_stop - unit.c1_start, plan.shape[4]))
-        for name, a in arrays.items():
+        for a in arrays.values():
             if a.dtype.kind == "f":
                 a[:] = rng.standard_normal(a.shape)
         arrays["status"][:] = st.OK
-        arrays["newton_iterations"][:] = rng.integers(1, 30, a.shape)
+        arrays["newton_iterations"][:] = rng.integers(1, 30, arrays["status"].shape)
         write_unit(path, unit, arrays)
     mark_updated(path)
     return plan.n_points
