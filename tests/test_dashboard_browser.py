@@ -153,7 +153,7 @@ def test_login_progress_and_the_heatmap_match_the_atlas(page, svc):
         wait_done(pg, cid)
         ds = atlas_of(c, cid)
         committed = int((ds.status.values != st.NOT_COMPUTED).sum())
-        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {committed}")
+        pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {committed}")
         drawn = cells(pg)
         assert len(drawn) == committed == ds.status.size
         ok = ds.status == st.OK
@@ -207,7 +207,8 @@ def test_failed_points_are_drawn_as_failed(page, svc):
         login(pg, svc)
         pg.goto(f"{svc.url}/ui#/c/{cid}")
         wait_done(pg, cid)
-        pg.wait_for_function(f"document.querySelectorAll('rect.cell[data-status=\"failed\"]').length === {n_failed}")
+        pg.wait_for_function(f"() => document.querySelectorAll('rect.cell[data-status=\"failed\"]').length"
+                             f" === {n_failed}")
         drawn = [d for d in cells(pg) if d["status"] == "failed"]
         assert {d["fill"] for d in drawn} == {"#737373"}  # mid grey: no state
         d = drawn[0]
@@ -231,7 +232,7 @@ def test_a_cancelled_campaign_resumed_from_the_page_reaches_100(page, svc):
         row = wait_state(c, cid, ["cancelled", "succeeded"], timeout=900)
         pg.wait_for_function("s => document.getElementById('c-progress').dataset.state === s", arg=row["state"])
         done_before = row["progress"]["points_done"]
-        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {done_before}")
+        pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {done_before}")
         if row["state"] == "cancelled":
             pg.fill("#c-priority", "5")
             pg.click("#c-priority-set")
@@ -240,6 +241,6 @@ def test_a_cancelled_campaign_resumed_from_the_page_reaches_100(page, svc):
             pg.click("#c-resubmit")
         wait_done(pg, cid)
         total = c.get(f"/campaigns/{cid}").json()["progress"]["points_total"]
-        pg.wait_for_function(f"document.querySelectorAll('rect.cell').length === {total}")
+        pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {total}")
         assert c.get(f"/campaigns/{cid}").json()["runs"] >= (2 if row["state"] == "cancelled" else 1)
         assert not pg.errors, pg.errors
