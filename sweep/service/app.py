@@ -630,8 +630,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     app.include_router(router)
     from sweep.service import routes_atlas, routes_dashboard  # the atlas over HTTP; the dashboard at /ui
-    app.include_router(routes_atlas.atlas_router(API_PREFIX, UserDep, visible, ProblemError))
-    routes_dashboard.install(app, API_PREFIX, UserDep, visible, ProblemError)
+    app.include_router(routes_atlas.atlas_router(API_PREFIX, UserDep, visible, ProblemError, _responses))
+    routes_dashboard.install(app, API_PREFIX, UserDep, visible, ProblemError, _responses)
     app.add_middleware(_PollFastPath, lookup=poll_lookup)
     app.openapi = lambda: _openapi(app)
     return app

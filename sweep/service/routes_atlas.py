@@ -112,8 +112,10 @@ def _byte_range(header: str | None, size: int) -> tuple[int, int] | None | bool:
     return start, stop
 
 
-def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, Any]], problem) -> APIRouter:
-    """The routes (``user_dep``: the bearer-token dependency; ``visible(cid, user)``: the row or a 404)."""
+def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, Any]], problem,
+                 responses: Callable[..., dict] = lambda *codes: {}) -> APIRouter:
+    """The routes (``user_dep``: the bearer-token dependency; ``visible(cid, user)``: the row or a 404;
+    ``responses(*codes)``: the documented error responses, as the other routes declare them)."""
     router = APIRouter(prefix=prefix, tags=["atlas"])
 
     def not_found(cid: str, key: str):
@@ -123,17 +125,22 @@ def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, 
         done = row["state"] == "succeeded" and not row["units_failed"] and not row["resubmit_requested"]
         return IMMUTABLE if done and key.rsplit("/", 1)[-1] != "zarr.json" else REVALIDATE
 
-    @router.get("/campaigns/{cid}/zarr", summary="the atlas store's manifest: every key, its size and SHA-256")
+    @router.get("/campaigns/{cid}/zarr", summary="the atlas store's manifest: every key, its size and SHA-256",
+                responses=responses(404))
     async def manifest(cid: str, user: user_dep) -> dict[str, Any]:
         row = visible(cid, user)
         files = await asyncio.to_thread(store_manifest, Path(row["store"]))
         return {"campaign_id": cid, "state": row["state"], "spec_hash": row["spec_hash"],
                 "complete": row["state"] == "succeeded" and not row["resubmit_requested"], "files": files}
 
-    @router.api_route("/campaigns/{cid}/zarr/{key:path}", methods=["GET", "HEAD"],
+    @router.api_route("/campaigns/{cid}/zarr/{key:path}", methods=["GET"], operation_id="atlas_key",
                       summary="one key of the atlas store (zarr v3 metadata or a chunk); Range and ETag supported",
-                      responses={200: {"content": {"application/octet-stream": {}}}, 206: {}, 304: {}, 404: {},
-                                 416: {}})
+                      responses={**responses(404, 416),
+                                 200: {"description": "the key's bytes",
+                                       "content": {"application/octet-stream": {}, "application/json": {}}},
+                                 206: {"description": "the requested byte range",
+                                       "content": {"application/octet-stream": {}, "application/json": {}}},
+                                 304: {"description": "not modified (If-None-Match)"}})
     async def key(cid: str, key: str, request: Request, user: user_dep) -> Response:
         row = visible(cid, user)
         raw = request.scope.get("raw_path", b"").lower()
@@ -165,4 +172,6 @@ def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, 
             return Response(status_code=status, headers=headers, media_type=media)
         return Response(data, status_code=status, headers=headers, media_type=media)
 
+    router.add_api_route("/campaigns/{cid}/zarr/{key:path}", key, methods=["HEAD"], operation_id="atlas_key_head",
+                         include_in_schema=False)
     return router

@@ -110,11 +110,12 @@ def _static(name: str) -> Path:
     return Path(str(resources.files("sweep.service") / "static" / name))
 
 
-def install(app: FastAPI, prefix: str, user_dep, visible, problem) -> None:
+def install(app: FastAPI, prefix: str, user_dep, visible, problem, responses=lambda *codes: {}) -> None:
     """Mount the dashboard (``/ui``, ``/ui/static``, ``/`` redirects) and the heatmap endpoint on ``app``."""
 
     @app.get(f"{prefix}/campaigns/{{cid}}/heatmap", tags=["dashboard"],
-             summary="the atlas as heatmap panels (colours of `sweep plot`) for the dashboard")
+             summary="the atlas as heatmap panels (colours of `sweep plot`) for the dashboard",
+             responses=responses(404, 409))
     async def heatmap(cid: str, user: user_dep,
                       tol: Annotated[float | None, Query(gt=0, lt=1)] = None) -> dict[str, Any]:
         row = visible(cid, user)
