@@ -21,11 +21,13 @@ from fastapi import FastAPI, Query
 from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
+from workers import verdict as vd
+
 __all__ = ["install", "heatmap_data", "VERDICTS"]
 
 # the `verdict` variable's flags (when the atlas has it)
-VERDICTS = {0: "not_computed", 1: "stable", 2: "unstable", 3: "finite_size", 4: "unresolved", 5: "no_state"}
-FINITE_SIZE = 3
+VERDICTS = {code: name for name, code in vd.FLAGS.items()}
+FINITE_SIZE, UNRESOLVED = vd.FINITE_SIZE, vd.UNRESOLVED
 
 
 def _num(x) -> float | None:
@@ -69,7 +71,6 @@ def heatmap_data(store: Path, tol: float | None = None) -> dict[str, Any]:
                 v = np.where(ok, sl.max_re_lambda.values, np.nan)
                 stable = plots.stable_mask(v, float(g), float(hh), tol) & ok
                 unstable = plots.unstable_mask(v, float(g), float(hh), tol) & ok
-                bulk = unstable & (sl.mode_localization.values < plots.LOCALIZATION_THRESHOLD)
                 deloc = ok & (sl.localization.values < plots.LOCALIZATION_THRESHOLD)
                 verdict = sl.verdict.values if has_verdict else None
                 cells = []
@@ -79,15 +80,16 @@ def heatmap_data(store: Path, tol: float | None = None) -> dict[str, Any]:
                         if s == st.NOT_COMPUTED:
                             continue
                         colour = to_hex(cmap(norm(v[i, j]))) if ok[i, j] else greys.get(s, grey_other)
-                        marks = [name for name, mask in (("bulk_mode", bulk), ("delocalized", deloc)) if mask[i, j]]
-                        vd = int(verdict[i, j]) if verdict is not None else None
-                        if vd == FINITE_SIZE:
-                            marks.append("finite_size")
+                        # the marks of `sweep plot`: finite-size and unresolved instabilities from the verdict
+                        # (mode_localization is a diagnostic only, PHYSICS.md section 5), delocalized states
+                        judged = int(verdict[i, j]) if verdict is not None else None
+                        marks = [name for name, code in (("finite_size", FINITE_SIZE), ("unresolved", UNRESOLVED))
+                                 if judged == code] + (["delocalized"] if deloc[i, j] else [])
                         cells.append({"i": i, "j": j, "omega": float(w), "c1": float(c1), "status": names.get(s, s),
                                       "max_re_lambda": _num(sl.max_re_lambda.values[i, j]),
                                       "leading_imag": _num(sl.leading_imag.values[i, j]),
                                       "power": _num(sl.power.values[i, j]),
-                                      "verdict": VERDICTS.get(vd, vd) if vd is not None else None,
+                                      "verdict": VERDICTS.get(judged, judged) if judged is not None else None,
                                       "stability": "stable" if stable[i, j] else "unstable" if unstable[i, j]
                                       else None, "colour": colour, "marks": marks})
                 c1_line = np.linspace(sl.c1.values.min(), min(sl.c1.values.max(), lat["c2"]), 50)

@@ -129,7 +129,7 @@ function tipText(cell) {
 }
 
 function patterns(defs) {
-  const dots = svg("pattern", { id: "hatch-bulk_mode", width: 4, height: 4, patternUnits: "userSpaceOnUse" });
+  const dots = svg("pattern", { id: "hatch-finite_size", width: 4, height: 4, patternUnits: "userSpaceOnUse" });
   dots.append(svg("circle", { cx: 2, cy: 2, r: 0.7, fill: "#262626" }));
   const slash = svg("pattern", { id: "hatch-delocalized", width: 5, height: 5, patternUnits: "userSpaceOnUse" });
   slash.append(svg("path", { d: "M0,5 L5,0", stroke: "#262626", "stroke-width": 0.7 }));
@@ -145,7 +145,7 @@ function renderHeatmap(data) {
     ...data.scale.flatMap(s => [el("span", { class: "swatch", bg: s.colour }), num(s.value, 1)]),
     el("span", { class: "swatch", bg: data.greys.below_onset }), "below onset (no state)",
     el("span", { class: "swatch", bg: data.greys.no_state }), "no state (not converged, …)",
-    " · dots: bulk-mode instability · slashes: delocalized state · ring: finite-size instability (verdict)" +
+    " · dots: finite-size instability (verdict) · ring: unresolved (verdict) · slashes: delocalized state" +
     " · dashed: existence region 0 < ν_s < |c2 − c1|");
   root.replaceChildren(...data.panels.map(p => {
     const nx = p.omega.length, ny = p.c1.length;
@@ -166,8 +166,8 @@ function renderHeatmap(data) {
       r.addEventListener("mouseleave", () => { tip.hidden = true; });
       s.append(r);
       for (const m of c.marks) {
-        if (m === "finite_size") {
-          s.append(svg("circle", { class: "mark mark-finite_size", cx: x(c.j) + cw / 2, cy: y(c.i) + ch / 2,
+        if (m === "unresolved") {
+          s.append(svg("circle", { class: "mark mark-unresolved", cx: x(c.j) + cw / 2, cy: y(c.i) + ch / 2,
                                    r: Math.min(cw, ch) / 3, fill: "none", stroke: "#000", "stroke-width": 1,
                                    "pointer-events": "none" }));
         } else {
