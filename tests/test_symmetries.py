@@ -1,4 +1,9 @@
-"""h -> -h on the same branch, the spectrum's mirror about Re lambda = -Gamma, residuals at ok points."""
+"""h -> -h on the same branch, the spectrum's mirror about Re lambda = -Gamma, residuals at ok points.
+
+On the phase-locked path h enters only through chi = sqrt(h^2 - Gamma^2), so h -> -h holds there by
+construction; the symmetry is tested on the general path (complex Newton on the full eq:stationary_system),
+against psi -> i psi (PHYSICS.md section 3) and a residual written out here from the equation itself.
+"""
 
 import numpy as np
 import pytest
@@ -11,18 +16,48 @@ from workers.unit import VARIABLES, compute_unit
 OMEGA = np.linspace(-0.1, 0.6, 29)
 
 
+def stationary_residual(psi, omega, c1, c2, gamma, h):
+    """F(psi) of eq:stationary_system on the paper's chain (M = 2N - 1 sites, bonds c1, c2, c1, ...), from scratch."""
+    m = psi.size
+    kappa = np.where(np.arange(m - 1) % 2 == 0, c1, c2)
+    k_psi = np.zeros_like(psi)
+    k_psi[:-1] += kappa * psi[1:]
+    k_psi[1:] += kappa * psi[:-1]
+    return k_psi + np.abs(psi) ** 2 * psi - (omega + 1j * gamma) * psi + h * np.conj(psi)
+
+
 @pytest.mark.parametrize("branch", [1, -1])
-@pytest.mark.parametrize("method", ["phase-locked", "general"])
-def test_sign_of_h_is_not_physics(branch, method):
+def test_sign_of_h_is_not_physics(branch):
+    """The general path's atlas at -h equals the one at +h on the same branch."""
     c1 = [0.3, 0.6]
-    a = compute_unit(OMEGA, c1, 0.05, 0.04, branch, cells=12, method=method)
-    b = compute_unit(OMEGA, c1, -0.05, 0.04, branch, cells=12, method=method)
+    a = compute_unit(OMEGA, c1, 0.05, 0.04, branch, cells=12, method="general")
+    b = compute_unit(OMEGA, c1, -0.05, 0.04, branch, cells=12, method="general")
     assert np.array_equal(a["status"], b["status"])
     assert (a["status"] == st.OK).sum() > 20
     for name in VARIABLES:
         if name in ("status", "newton_iterations", "residual"):
             continue
         assert_allclose(b[name], a[name], rtol=1e-9, atol=1e-10, equal_nan=True, err_msg=name)
+
+
+@pytest.mark.parametrize("branch", [1, -1])
+@pytest.mark.parametrize("omega,c1,h,gamma", [(0.2, 0.4, 0.05, 0.04), (0.37, 0.6, 0.05, 0.04), (0.3, 0.5, 0.2, 0.1)])
+def test_state_at_minus_h_is_i_times_the_state_at_h(omega, c1, h, gamma, branch):
+    """psi(-h) = +-i psi(h) on the general path, and i psi(h) solves the full equation at -h."""
+    a = solve_point(omega, c1, h, gamma, branch, cells=15, method="general")
+    b = solve_point(omega, c1, -h, gamma, branch, cells=15, method="general")
+    assert a.status == st.OK and b.status == st.OK
+    # the map itself, independently of the solver at -h
+    assert np.abs(stationary_residual(1j * a.psi, omega, c1, 1.0, gamma, -h)).max() < 1e-9
+    assert np.abs(stationary_residual(a.psi, omega, c1, 1.0, gamma, -h)).max() > 1e-3  # h does enter F
+    # and the solver at -h found that state (up to the overall sign psi -> -psi, also a symmetry)
+    sign = 1.0 if abs(b.psi[0] - 1j * a.psi[0]) < abs(b.psi[0] + 1j * a.psi[0]) else -1.0
+    assert_allclose(b.psi, sign * 1j * a.psi, atol=1e-8)
+    assert np.abs(b.psi).max() > 0.05  # not the trivial state
+    la, lb = a.spectrum.eigenvalues, b.spectrum.eigenvalues
+    assert la.size == lb.size
+    assert np.min(np.abs(la[:, None] - lb[None, :]), axis=1).max() < 1e-7
+    assert np.min(np.abs(lb[:, None] - la[None, :]), axis=1).max() < 1e-7
 
 
 @pytest.mark.parametrize("h,gamma,branch", [(0.05, 0.04, 1), (-0.05, 0.04, -1), (0.2, 0.1, 1), (0.0, 0.0, 1)])
