@@ -24,10 +24,10 @@ C1 = [0.3, 0.45, 0.6, 0.75]
 OMEGA = {"start": -0.1, "stop": 0.6, "num": 15}  # step 0.05: omega = 0.35 and 0.4 on the grid
 
 
-def _spec(store, **grid) -> dict:
+def _spec(store, method="phase-locked", c1=C1, **grid) -> dict:
     return {"lattice": {"cells": 14, "c2": 1.0, "boundary": "paper"},
-            "grid": {"omega": OMEGA, "c1": C1, **grid},
-            "solver": {"method": "phase-locked", "tol": 1e-10, "max_iter": 30},
+            "grid": {"omega": OMEGA, "c1": c1, **grid},
+            "solver": {"method": method, "tol": 1e-10, "max_iter": 30},
             "run": {"store": str(store), "c1_per_unit": 2}}
 
 
@@ -40,7 +40,11 @@ def atlases(tmp_path_factory):
         driven = sweep.run(_spec(tmp / "driven.zarr", h=[-0.05, 0.05], gamma=[0.04], branch=[1, -1]),
                            client=client, progress=False)
         cons = sweep.run(_spec(tmp / "cons.zarr", h=[0.0], gamma=[0.0], branch=[1]), client=client, progress=False)
-    return {"driven": sweep.open_atlas(driven), "cons": sweep.open_atlas(cons), "paths": (driven, cons)}
+        # the general path, where h enters F itself (on the phase-locked path only chi = sqrt(h^2 - Gamma^2) does)
+        general = sweep.run(_spec(tmp / "general.zarr", method="general", c1=[0.3, 0.6], h=[-0.05, 0.05],
+                                  gamma=[0.04], branch=[1, -1]), client=client, progress=False)
+    return {"driven": sweep.open_atlas(driven), "cons": sweep.open_atlas(cons), "general": sweep.open_atlas(general),
+            "paths": (driven, cons)}
 
 
 def _flat(mesh) -> np.ma.MaskedArray:
@@ -106,13 +110,22 @@ def test_heatmap_draws_the_atlas_slice(atlases, branch, h):
 
 
 def test_sign_of_h_is_not_physics_on_the_figures(atlases):
-    """PHYSICS.md section 3: the heatmap at -h is the heatmap at +h on the same branch."""
-    ds = atlases["driven"]
+    """PHYSICS.md section 3: the heatmap at -h is the heatmap at +h on the same branch.
+
+    On an atlas of the general path: on the phase-locked one this holds by construction.
+    """
+    ds = atlases["general"]
     for branch in (1, -1):
         a = plots.plot_heatmap(ds, branch=branch, gamma=0.04, h=0.05).values
         b = plots.plot_heatmap(ds, branch=branch, gamma=0.04, h=-0.05).values
-        assert_allclose(a, b, rtol=0, atol=1e-10, equal_nan=True)
+        assert np.isfinite(a).sum() > 10
+        assert_allclose(a, b, rtol=0, atol=1e-8, equal_nan=True)
+        # the atlas itself: i psi(h) solves at -h, so |psi_1| and the power agree, and the statuses
+        sel = [ds.sel(branch=branch, gamma=0.04, h=hh) for hh in (0.05, -0.05)]
+        assert_array_equal(sel[0].status.values, sel[1].status.values)
+        assert_allclose(sel[0].edge_amplitude.values, sel[1].edge_amplitude.values, atol=1e-9, equal_nan=True)
     # while the branch does matter
+    ds = atlases["driven"]
     a = plots.plot_heatmap(ds, branch=1, gamma=0.04, h=0.05)
     b = plots.plot_heatmap(ds, branch=-1, gamma=0.04, h=0.05)
     assert a.stable.sum() < b.stable.sum()
