@@ -68,7 +68,8 @@ def test_newton_reports_failure_instead_of_raising():
                max_iter=15)
     assert not r.converged and r.iterations == 15 and r.residual > 0.5
     r = newton(lambda x: x**2 + 1, lambda x: (2 * x).reshape(1, -1), banded_solver(0, 0), np.array([0.0]))
-    assert not r.converged and "singular" in r.message.lower() or "finite" in r.message.lower()
+    assert not r.converged
+    assert "singular" in r.message.lower() or "finite" in r.message.lower(), r.message
 
 
 def test_newton_converges_quadratically():
