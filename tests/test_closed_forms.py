@@ -42,13 +42,27 @@ def test_zero_state_spectrum_lies_on_the_bands(omega, c1, h, gamma, boundary):
 
 
 @pytest.mark.parametrize("omega,c1,h,gamma", CASES)
-def test_finite_spectrum_fills_the_essential_spectrum(omega, c1, h, gamma):
-    """Every closed-form band point is close to an eigenvalue of a long finite lattice."""
-    lat = make_lattice(100, c1, 1.0, "paper")
+def test_finite_spectrum_is_the_essential_spectrum_at_the_lattice_wavenumbers(omega, c1, h, gamma):
+    """The paper's chain (b_0 = b_N = 0, 2N - 1 sites) has the bulk eigenvalues e = +-|c1 + c2 e^{ik}| at exactly
+    k_j = pi j / N, j = 1..N-1 (a sine ansatz vanishing at b_0 and b_N), plus the zero mode. So every eigenvalue of
+    L(0) off the edge pair is a point of eq:essential_spectrum at some k_j, and each k_j gives four of them."""
+    cells = 100
+    lat = make_lattice(cells, c1, 1.0, "paper")
+    e = np.linalg.eigvalsh(lat.k_dense())
+    k = np.pi * np.arange(1, cells) / cells
+    ck = np.abs(c1 + np.exp(1j * k))
+    assert_allclose(np.sort(e), np.sort(np.concatenate([ck, -ck, [0.0]])), atol=1e-12)
     lam = np.linalg.eigvals(linearization_dense(np.zeros(2 * lat.sites), lat, omega, gamma, h))
-    bands = cf.essential_spectrum(omega, c1, 1.0, h, gamma, k=np.linspace(0, np.pi, 60)).ravel()
-    dist = np.min(np.abs(bands[:, None] - lam[None, :]), axis=1)
-    assert dist.max() < 0.08
+    bands = cf.essential_spectrum(omega, c1, 1.0, h, gamma, k=k).ravel()
+    predicted = np.concatenate([bands, cf.edge_eigenvalues_zero(omega, h, gamma)])
+    assert predicted.size == lam.size
+    # both ways, to the sqrt(round-off) sensitivity of coalescing pairs (|omega - e| = |h|)
+    assert np.min(np.abs(predicted[:, None] - lam[None, :]), axis=1).max() < 1e-6
+    assert np.min(np.abs(lam[:, None] - predicted[None, :]), axis=1).max() < 1e-6
+    # each band point is on the line Re lambda = -Gamma or on the real segment |lambda + Gamma| <= |h|
+    on_line = np.abs(bands.real + gamma) < 1e-12
+    on_segment = (np.abs(bands.imag) < 1e-12) & (np.abs(bands.real + gamma) <= abs(h) + 1e-12)
+    assert np.all(on_line | on_segment)
 
 
 def test_zeta_is_the_paper_phase_up_to_sign():
