@@ -26,6 +26,31 @@ def test_walls_make_the_onsite_laplacian_uniform(boundary):
     assert f[-2] == pytest.approx(0.01 * lat.kappa[-1] * 0.3, rel=1e-14)
 
 
+@pytest.mark.parametrize("boundary", ["paper", "open"])
+@pytest.mark.parametrize("c2", [2.0, 0.5])
+def test_c2_scaling_is_an_identity_of_the_chain(boundary, c2):
+    """eq:nondim depends on (eps, c1, c2, omega, h, Gamma) only through eps^2 c1, eps^2 c2, eps^2 Delta, eps^2 h and
+    eps^2 Gamma (Delta = omega - c1 - c2, the wall springs c2 and c1 or c2), so the chain at (eps, c1, c2, omega, h,
+    Gamma) is the chain at (eps sqrt(c2), c1/c2, 1, omega/c2, h/c2, Gamma/c2), and the same initial data give the
+    same u(t): the reduced model's c2 scaling (psi ~ sqrt(c2), T ~ 1/c2) seen from the pendulums."""
+    eps, c1, omega, gamma, h = 0.05, 0.6, 0.37, 0.04, 0.05
+    a = kg.kg_parameters(make_lattice(6, c1 * c2, c2, boundary), eps, omega * c2, gamma * c2, h * c2)
+    b = kg.kg_parameters(make_lattice(6, c1, 1.0, boundary), eps * np.sqrt(c2), omega, gamma, h)
+    assert a.drive_frequency == pytest.approx(b.drive_frequency, rel=1e-14)
+    assert_allclose(a.eps2 * a.diag, b.eps2 * b.diag, rtol=1e-14)
+    rng = np.random.default_rng(3)
+    for t in (0.0, 1.3, 40.0):
+        u, v = 0.1 * rng.standard_normal(a.diag.size), 0.1 * rng.standard_normal(a.diag.size)
+        assert_allclose(kg.kg_force(u, v, t, a), kg.kg_force(u, v, t, b), rtol=1e-12, atol=1e-15)
+    # through the compiled kernel, and the envelope read back in each model's own units
+    u0, v0 = 0.05 * rng.standard_normal(a.diag.size), 0.05 * rng.standard_normal(a.diag.size)
+    ta, ua, va, _ = kg.integrate_kg(u0, v0, a, 400.0, 9)
+    tb, ub, vb, _ = kg.integrate_kg(u0, v0, b, 400.0, 9)
+    assert_allclose(ua, ub, rtol=0, atol=1e-12)
+    assert_allclose(va, vb, rtol=0, atol=1e-12)
+    assert_allclose(kg.demodulate(ua, va, ta, a), np.sqrt(c2) * kg.demodulate(ub, vb, tb, b), atol=1e-9)
+
+
 def test_drive_frequency_and_time_scale():
     lat = make_lattice(5, 0.6)
     p = kg.kg_parameters(lat, 0.02, 0.37, 0.04, 0.05)

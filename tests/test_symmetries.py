@@ -77,3 +77,38 @@ def test_residual_below_tolerance_at_every_ok_point(method):
     assert ok.sum() > 30
     assert np.all(out["residual"][ok] < 1e-10)
     assert np.all(np.isnan(out["power"][~ok]))
+
+
+@pytest.mark.parametrize("method", ["phase-locked", "general"])
+@pytest.mark.parametrize("c2", [2.0, 0.5])
+def test_c2_scaling_identity(method, c2):
+    """(c1, c2, omega, h, Gamma) -> (c1/c2, 1, omega/c2, h/c2, Gamma/c2): psi -> psi / sqrt(c2), P and lambda / c2.
+
+    Dividing eq:stationary_system by c2 and writing psi = sqrt(c2) psi~ gives the same equation for psi~ with
+    the scaled parameters; time scales by c2, so the spectrum does too. The only test with c2 != 1."""
+    base = dict(omega=np.array([0.05, 0.2, 0.37, 0.5]), c1=0.6, h=0.05, gamma=0.04)
+    for branch in (1, -1):
+        ref = [solve_point(w, base["c1"], base["h"], base["gamma"], branch, cells=15, method=method)
+               for w in base["omega"]]
+        got = [solve_point(c2 * w, c2 * base["c1"], c2 * base["h"], c2 * base["gamma"], branch, cells=15, c2=c2,
+                           method=method) for w in base["omega"]]
+        assert sum(r.status == st.OK for r in ref) >= 3
+        for r, g in zip(ref, got):
+            assert g.status == r.status
+            if r.status != st.OK:
+                continue
+            assert g.power == pytest.approx(c2 * r.power, rel=1e-9)
+            assert_allclose(np.abs(g.psi), np.sqrt(c2) * np.abs(r.psi), atol=1e-9)
+            assert g.localization == pytest.approx(r.localization, rel=1e-9)
+            assert g.spectrum.leading.real == pytest.approx(c2 * r.spectrum.leading.real, rel=1e-6, abs=1e-9)
+            assert abs(g.spectrum.leading.imag) == pytest.approx(c2 * abs(r.spectrum.leading.imag), rel=1e-6, abs=1e-9)
+            lg, lr = g.spectrum.eigenvalues, c2 * r.spectrum.eigenvalues
+            assert np.min(np.abs(lg[:, None] - lr[None, :]), axis=1).max() < 1e-7 * c2
+    # and the atlas variables of a unit, through the same path a campaign takes
+    a = compute_unit(base["omega"], [0.3, 0.6], 0.05, 0.04, -1, cells=12, method=method)
+    b = compute_unit(c2 * base["omega"], [0.3 * c2, 0.6 * c2], 0.05 * c2, 0.04 * c2, -1, cells=12, c2=c2,
+                     method=method)
+    assert np.array_equal(a["status"], b["status"])
+    for name, factor in [("power", c2), ("power_paper", c2), ("max_re_lambda", c2), ("leading_imag", c2),
+                         ("edge_amplitude", np.sqrt(c2)), ("localization", 1.0)]:
+        assert_allclose(b[name], factor * a[name], rtol=1e-6, atol=1e-9, equal_nan=True, err_msg=name)
