@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from sweep.errors import InputError
+from sweep.errors import InputError, SweepError
 from sweep.validate import int_at_least
 
 __all__ = ["register"]
@@ -126,6 +126,14 @@ def _existing_store(text: str) -> Path | str:
     if not there:
         what = "an object prefix" if isinstance(path, str) else "a directory"
         raise InputError(f"`STORE`: no atlas at {text!r} (expected {what} with zarr.json)")
+    from sweep.store import read_attrs
+
+    try:
+        attrs = read_attrs(path)
+    except SweepError as exc:
+        raise InputError(f"`STORE`: {exc}") from None
+    if "sweep_spec" not in attrs:
+        raise InputError(f"`STORE`: {text!r} is a zarr group but not a sweep atlas (no `sweep_spec` attribute)")
     return path
 
 

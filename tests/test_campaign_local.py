@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import threading
 
 import numpy as np
@@ -13,7 +15,7 @@ import sweep
 from sweep import queries
 from sweep.runner import run_campaign
 from sweep.spec import parse_spec, spec_hash
-from tests.conftest import assert_atlas_equal, reference_atlas, run_sweep, write_spec
+from tests.conftest import assert_atlas_equal, child_env, reference_atlas, run_sweep, spec_dict, sweep_cmd, write_spec
 from workers import status as st
 from workers.states import VARIABLES, solve_point
 
@@ -170,3 +172,43 @@ def test_asynchronous_driver_on_an_event_loop(small_spec):
     result = asyncio.run(main())
     assert result.units_computed == 6 and len(seen) == 6 and not result.stopped
     assert_atlas_equal(sweep.open_atlas(small_spec["run"]["store"]).load(), reference_atlas(small_spec))
+
+
+@pytest.mark.parametrize("command", ["resume", "status", "show", "verify"])
+def test_store_commands_refuse_a_path_that_is_not_an_atlas(tmp_path, command):
+    """A missing path, a directory of other files and a zarr group of another program: one line naming
+    `STORE`, exit code 2, nothing written."""
+    import zarr
+
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "thesis.tex").write_text("keep me")
+    zarr.open_group(os.fspath(tmp_path / "plain.zarr"), mode="w").create_array("x", shape=(3,), dtype="f8")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    for target in ("missing.zarr", "notes", "plain.zarr"):
+        r = run_sweep(command, target, cwd=tmp_path)
+        assert r.returncode == 2, (target, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: `STORE`"), (target, r.stderr)
+        assert "Traceback" not in r.stderr
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+@pytest.mark.parametrize("args", [["submit", "spec.json"], ["watch", "c0ffee"], ["cancel", "c0ffee"]])
+def test_service_commands_without_a_server_or_a_token_say_so_in_one_line(tmp_path, args):
+    """No service listening and no token anywhere: one line naming the server, no traceback."""
+    import socket
+
+    write_spec(tmp_path / "spec.json", spec_dict(tmp_path / "atlas.zarr"))
+    with socket.socket() as s:  # a port that is bound and not listening: connections are refused
+        s.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{s.getsockname()[1]}"
+        env = {k: v for k, v in child_env().items() if not k.startswith("SWEEP_")}
+        r = subprocess.run(sweep_cmd(*args, "--server", url), cwd=tmp_path, env=env, capture_output=True, text=True,
+                           timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode != 0 and len(lines) == 1 and url in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+    # a token file that does not exist is bad input: exit code 2, naming the flag
+    r = subprocess.run(sweep_cmd(*args, "--server", url, "--token-file", "nope"), cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "`--token-file`" in r.stderr, r.stderr
