@@ -1,7 +1,8 @@
 """Newton and continuation on problems with known answers (folds, no roots, exact landing)."""
 
 import numpy as np
-from numpy.testing import assert_allclose
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
 
 from workers.continuation import Continuation
 from workers.newton import banded_solver, newton
@@ -76,3 +77,21 @@ def test_newton_converges_quadratically():
     r = newton(lambda x: x**2 - 2, lambda x: (2 * x).reshape(1, -1), banded_solver(0, 0), np.array([1.0]))
     assert r.converged and r.iterations <= 6
     assert abs(r.x[0] - np.sqrt(2)) < 1e-15
+
+
+@pytest.mark.parametrize("method", ["phase-locked", "general"])
+def test_a_line_newton_cannot_follow_is_data_not_an_exception(method):
+    """One Newton iteration allowed: the continuation cannot leave the onset, so every point above the onset
+    is ``not_converged`` (with NaN variables) and those below it ``below_onset``; nothing raises."""
+    from workers import status as st
+    from workers.states import solve_line
+
+    omega = np.linspace(-0.1, 0.5, 7)  # branch +1 at (h, Gamma) = (0.05, 0.04): onset at omega = chi = 0.03
+    line = solve_line(omega, 0.5, 0.05, 0.04, 1, cells=12, method=method, max_iter=1)
+    status = line.arrays["status"]
+    assert_array_equal(status, np.where(omega > 0.03, st.NOT_CONVERGED, st.BELOW_ONSET))
+    assert np.all(np.isnan(line.arrays["power"])) and np.all(np.isnan(line.arrays["max_re_lambda"]))
+    assert "no acceptable corrector" in line.report.reason
+    # and with the default Newton the same line is computed
+    ok = solve_line(omega, 0.5, 0.05, 0.04, 1, cells=12, method=method).arrays["status"]
+    assert_array_equal(ok, np.where(omega > 0.03, st.OK, st.BELOW_ONSET))
