@@ -126,13 +126,14 @@ def _existing_store(text: str) -> Path | str:
     if not there:
         what = "an object prefix" if isinstance(path, str) else "a directory"
         raise InputError(f"`STORE`: no atlas at {text!r} (expected {what} with zarr.json)")
-    from sweep.store import read_attrs
+    from sweep.store import LOCK_NAME, read_attrs
 
     try:
         attrs = read_attrs(path)
     except SweepError as exc:
         raise InputError(f"`STORE`: {exc}") from None
-    if "sweep_spec" not in attrs:
+    # a template being created by a run (locked) has no spec yet: the lock check that follows says so
+    if "sweep_spec" not in attrs and not location(path).exists(LOCK_NAME):
         raise InputError(f"`STORE`: {text!r} is a zarr group but not a sweep atlas (no `sweep_spec` attribute)")
     return path
 
