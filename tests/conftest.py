@@ -67,7 +67,17 @@ def free_port() -> int:
 
 
 def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
-    """Every variable of a spec's atlas computed in this process, unit by unit, with no dask and no store."""
+    """Every variable of a spec's atlas computed in this process, unit by unit, with no dask and no store.
+
+    With one BLAS thread, as the workers run (``BLAS_ENV``): the comparison is bit for bit, and a threaded
+    BLAS may sum in another order."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _reference_atlas(spec)
+
+
+def _reference_atlas(spec: dict) -> dict[str, np.ndarray]:
     from sweep.plan import make_plan
     from sweep.spec import parse_spec
     from workers.states import VARIABLES
@@ -114,6 +124,34 @@ def wait_for(predicate, timeout: float, interval: float = 0.1, what: str = "cond
             return value
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def advance_until(proc: subprocess.Popen, predicate, what: str, timeout: float = 600) -> None:
+    """Let ``proc``'s session (a driver and its cluster, started with start_new_session=True) run in short
+    slices, frozen with SIGSTOP in between, until ``predicate()`` holds; return with the session frozen
+    (SIGCONT it, or kill it). The gate is an event (files in a store), not a clock: while the predicate is
+    checked nothing can progress, so a campaign cannot finish behind the test's back on a loaded machine."""
+    t0 = time.monotonic()
+    while True:
+        os.killpg(proc.pid, signal.SIGSTOP)
+        if predicate():
+            return
+        if proc.poll() is not None or time.monotonic() - t0 > timeout:
+            raise AssertionError(f"the process ended or timed out before {what}")
+        os.killpg(proc.pid, signal.SIGCONT)
+        time.sleep(0.02)
+
+
+def importorskip_unless_ci(name: str):
+    """``pytest.importorskip`` locally; under CI=true a missing extra is an error, never a silent skip."""
+    import importlib
+
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+        try:
+            return importlib.import_module(name)
+        except ImportError as exc:
+            pytest.fail(f"CI=true and the test extra {name!r} is missing: {exc}", pytrace=False)
+    return pytest.importorskip(name)
 
 
 @pytest.fixture

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -18,6 +19,7 @@ from sweep.plan import DONE, PENDING, make_plan
 from sweep.runner import BLAS_ENV, run_campaign
 from sweep.spec import parse_spec
 from tests.conftest import (
+    advance_until,
     assert_atlas_equal,
     child_env,
     kill_tree,
@@ -92,9 +94,12 @@ def _start_driver(tmp_path):
 def test_sigkill_of_the_driver_then_resume_computes_only_the_missing_units(tmp_path, reference):
     spec, path, plan, driver = _start_driver(tmp_path)
     try:
-        wait_for(lambda: _done(plan, path) >= 3, timeout=120, interval=0.03, what="3 committed units")
+        advance_until(driver, lambda: _done(plan, path) >= 3, "3 committed units")
         children = psutil.Process(driver.pid).children(recursive=True)
+        assert _done(plan, path) < plan.n_units  # frozen mid-campaign
         os.kill(driver.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(driver.pid, signal.SIGCONT)  # its (stopped) workers must notice the death and exit
         driver.wait(timeout=10)
         # the embedded cluster's processes go down with the driver
         wait_for(lambda: not [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE],
@@ -129,16 +134,18 @@ def test_a_second_concurrent_run_is_refused(tmp_path):
     try:
         wait_for(lambda: (path / "zarr.json").exists() and (path / st_store.LOCK_NAME).exists(), timeout=60,
                  what="the first run to lock the store")
+        os.killpg(first.pid, signal.SIGSTOP)  # alive, holding the lock, and it cannot finish meanwhile
         snapshot = (path / st_store.LOCK_NAME).read_text()
         second = run_sweep("run", str(spec_file), "--workers", "1", "--no-progress")
-        assert first.poll() is None, "the first run ended before the second one was tried"
+        assert first.poll() is None
         assert second.returncode == 1
         errors = [line for line in second.stderr.strip().splitlines() if line.startswith("error:")]
         assert len(errors) == 1 and "being written by another run" in errors[0] and str(first.pid) in errors[0]
         assert (path / st_store.LOCK_NAME).read_text() == snapshot
         resumed = run_sweep("resume", str(path), "--workers", "1", "--no-progress")
         assert resumed.returncode == 1 and "being written by another run" in resumed.stderr
-        first.wait(timeout=240)
+        os.killpg(first.pid, signal.SIGCONT)
+        first.wait(timeout=600)
         assert first.returncode == 0, first.stderr.read()
     finally:
         kill_tree(first)
@@ -148,9 +155,11 @@ def test_a_second_concurrent_run_is_refused(tmp_path):
 def test_ctrl_c_stops_cleanly_and_resume_continues(tmp_path, reference):
     spec, path, plan, driver = _start_driver(tmp_path)
     try:
-        wait_for(lambda: _done(plan, path) >= 2, timeout=120, interval=0.03, what="2 committed units")
+        advance_until(driver, lambda: _done(plan, path) >= 2, "2 committed units")
+        assert _done(plan, path) < plan.n_units  # frozen mid-campaign
         os.killpg(driver.pid, signal.SIGINT)  # what a terminal does on Ctrl-C: the whole process group
-        _, err = driver.communicate(timeout=60)
+        os.killpg(driver.pid, signal.SIGCONT)  # (delivered as the session wakes up)
+        _, err = driver.communicate(timeout=300)
     finally:
         kill_tree(driver)
     assert driver.returncode == 130, err

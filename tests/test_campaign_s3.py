@@ -14,18 +14,28 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 
 import numpy as np
 import pytest
 
-from tests.conftest import child_env, free_port, kill_tree, run_sweep, spec_dict, sweep_cmd, wait_for, write_spec
+from tests.conftest import (
+    advance_until,
+    child_env,
+    free_port,
+    importorskip_unless_ci,
+    kill_tree,
+    run_sweep,
+    spec_dict,
+    sweep_cmd,
+    wait_for,
+    write_spec,
+)
 
 pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
-pytest.importorskip("s3fs")
-pytest.importorskip("moto")
+importorskip_unless_ci("s3fs")
+importorskip_unless_ci("moto")
 
 SECRET = "sweep-test-secret-9f3c"
 BUCKET = "sweep-atlases"
@@ -106,8 +116,7 @@ def killed_and_resumed(s3, tmp_path_factory):
                                         "--no-progress"), env=child_env(), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        wait_for(lambda: done() >= 3 or driver.poll() is not None, timeout=180, interval=0.1,
-                 what="3 committed units in S3")
+        advance_until(driver, lambda: done() >= 3, "3 committed units in S3")  # returns with the session frozen
         os.killpg(driver.pid, signal.SIGKILL)
         driver.wait(timeout=10)
     finally:
@@ -115,7 +124,6 @@ def killed_and_resumed(s3, tmp_path_factory):
     scan = st_store.scan(plan, url)
     before = {"done": scan.count(DONE), "pending": scan.count(PENDING),
               "lock": st_store.read_lock(url)}
-    time.sleep(0.5)
     resumed = run_sweep("resume", url, "--workers", "2", "--dashboard", "none", "--no-progress")
     local_spec = spec_dict(tmp / "local.zarr", **{k: spec["grid"][k] for k in ("omega", "c1", "h")})
     local = run_sweep("run", str(write_spec(tmp / "local.json", local_spec)), "--workers", "2", "--dashboard",

@@ -3,8 +3,6 @@ and a reused task key still held by a task of an earlier run (resubmitted, never
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from tests.conftest import run_sweep, spec_dict, write_spec
@@ -64,14 +62,20 @@ def test_tls_config_paths_are_relative_to_the_file(tmp_path):
         load_tls_config(tmp_path / "dask-tls.yaml")
 
 
-def _after(seconds: float, value: str) -> str:
-    time.sleep(seconds)
+def _until_released(event: str, value: str) -> str:
+    """An earlier run's task that holds its key until the test releases it (an event, not a sleep)."""
+    from distributed import Event
+
+    Event(event).wait()
     return value
 
 
 def test_a_key_held_by_an_earlier_runs_task_is_resubmitted_not_committed_failed(tmp_path):
-    """The earlier run's task (same deterministic key) is still running when the new run submits the unit."""
-    from distributed import Client, LocalCluster
+    """The earlier run's task (same deterministic key) is still running when the new run submits the unit:
+    it is held (a dask Event) until the new run's future for that key exists, then released."""
+    import threading
+
+    from distributed import Client, Event, LocalCluster
 
     from sweep import store as st_store
     from sweep.plan import DONE
@@ -83,15 +87,31 @@ def test_a_key_held_by_an_earlier_runs_task_is_resubmitted_not_committed_failed(
     said: list[str] = []
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
+        release = Event("earlier-run-release", client=client)
         campaign = Campaign(spec, progress=False, say=said.append).prepare()
         try:
             (unit,) = campaign.pending
             _, store, _, params, _ = campaign.task_args(unit)
-            earlier_run = client.submit(_after, 2.0, "an-earlier-run", pure=False)
-            held = client.submit(run_unit, store, unit, params, earlier_run, key=campaign.plan.key(unit), retries=0)
+            key = campaign.plan.key(unit)
+            earlier_run = client.submit(_until_released, "earlier-run-release", "an-earlier-run", pure=False)
+            held = client.submit(run_unit, store, unit, params, earlier_run, key=key, retries=0)
+            met = threading.Event()
+
+            def release_when_the_new_run_holds_the_key():
+                # the new run's submission is a second future on the same key of this client
+                while not met.wait(0.01):
+                    if client.refcount.get(key, 0) >= 2:
+                        met.set()
+                release.set()
+
+            releaser = threading.Thread(target=release_when_the_new_run_holds_the_key, daemon=True)
+            releaser.start()
             result = campaign.run(client)
+            assert met.is_set(), "the new run never submitted under the held key"
             assert held.status == "error"  # the earlier run's task ran, and did not commit
         finally:
+            met.set()
+            release.set()
             campaign.close()
     assert any("resubmitted under a fresh key" in m for m in said), said
     assert result.units_computed == 1 and result.units_failed == 0 and result.units_lost == 0

@@ -214,12 +214,15 @@ def test_auth(svc, alice, bob, root):
         r = sweep("serve", "token", "revoke", "carol", "--state", os.fspath(svc.state))
         assert r.returncode == 0, r.stderr
         assert carol.get("/campaigns").status_code == 401
-    r = sweep("serve", "token", "add", "dave", "--expires", "3s", "--state", os.fspath(svc.state))
+    # an expiring token works before its expiry (an hour: no race) and is refused, saying why, after it
+    r = sweep("serve", "token", "add", "dave", "--expires", "1h", "--state", os.fspath(svc.state))
     assert r.returncode == 0, r.stderr
     with svc.client(r.stdout.strip()) as dave:
         assert dave.get("/campaigns").status_code == 200
-        time.sleep(3.5)
-        r = dave.get("/campaigns")
+    r = sweep("serve", "token", "add", "erin", "--expires", "1s", "--state", os.fspath(svc.state))
+    assert r.returncode == 0, r.stderr
+    with svc.client(r.stdout.strip()) as erin:
+        r = wait_for(lambda: erin.get("/campaigns"), lambda r: r.status_code != 200, 120)
         assert r.status_code == 401 and "expired" in r.json()["detail"]
     for method, path in (("GET", ""), ("GET", "/events"), ("GET", "/summary"), ("GET", "/atlas"),
                          ("POST", "/cancel"), ("POST", "/resubmit"), ("DELETE", "")):
@@ -309,10 +312,19 @@ def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
         return spec
 
     wait_for(lambda: root.get("/queue").json(), lambda q: not q["running"] and not q["queued"], 120)
-    a1 = alice.post("/campaigns", json=slow(0.071)).json()["id"]
+    # the order of events is made, not assumed from dispatcher ticks: a1 (long) running, then b1 running
+    # beside it (bob is not behind alice's queue), then a2 and a3 queued behind alice's cap of one
+    long_a1 = slow(0.071)
+    long_a1["lattice"]["cells"] = 40
+    long_a1["grid"]["omega"] = {"start": -0.1, "stop": 0.6, "num": 40}
+    a1 = alice.post("/campaigns", json=long_a1).json()["id"]
+    wait_state(alice, a1, "running", timeout=120)
+    b1 = bob.post("/campaigns", json=slow(0.074)).json()["id"]
     a2 = alice.post("/campaigns", json=slow(0.072)).json()["id"]
     a3 = alice.post("/campaigns", json=slow(0.073), params={"priority": 5}).json()["id"]
-    b1 = bob.post("/campaigns", json=slow(0.074)).json()["id"]
+    q = root.get("/queue").json()
+    assert a1 in [e["id"] for e in q["running"]], "a1 finished before a2 and a3 were queued: make it longer"
+    assert {a2, a3} <= {e["id"] for e in q["queued"]}
     t0 = time.monotonic()
     while True:
         q = root.get("/queue").json()

@@ -6,6 +6,7 @@ units that run far longer than `--cancel-timeout` ends within the timeout."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 import numpy as np
@@ -15,6 +16,7 @@ from sweep import store as st_store
 from sweep.plan import DONE, FAILED, make_plan
 from sweep.service.engine import drive
 from sweep.spec import parse_spec
+from tests.conftest import wait_for
 from tests.test_service_support import tiny_spec
 
 pytestmark = [pytest.mark.cluster, pytest.mark.filterwarnings("ignore:Port .* is already in use:UserWarning")]
@@ -27,6 +29,33 @@ def slow_spec(path) -> dict:
     return spec
 
 
+def long_spec(path, cells: int = 40) -> dict:
+    """2 units of 160 points (79 sites by default, a few seconds each): far longer than a 0.2 s cancel timeout."""
+    spec = tiny_spec(cells=cells, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
+                                                                                   "num": 40}, branch=-1)
+    spec["run"].update(c1_per_unit=4, store=str(path))
+    return spec
+
+
+def _executing_count(dask_worker) -> int:
+    """Tasks whose thread still runs on this worker, cancelled ones included (dask cannot stop a running task)."""
+    return dask_worker.state.executing_count
+
+
+async def _executing(client) -> int:
+    return sum((await client.run(_executing_count)).values())
+
+
+async def _until(predicate, what: str, timeout: float = 600):
+    """Await an async predicate (an event on the cluster); the timeout is a guard only, never the gate."""
+    t0 = time.monotonic()
+    while not (value := await predicate()):
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.1)
+    return value
+
+
 async def _with_client(body):
     from distributed import Client, LocalCluster
 
@@ -37,7 +66,7 @@ async def _with_client(body):
 
 def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path):
     path = tmp_path / "atlas.zarr"
-    spec = parse_spec(slow_spec(path))
+    spec = parse_spec(long_spec(path))
     plan = make_plan(spec)
 
     async def body(client):
@@ -46,23 +75,26 @@ def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path):
         task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=0.2,
                                          on_prepared=lambda counts: prepared.set()))
         await asyncio.wait_for(prepared.wait(), 60)
-        await asyncio.sleep(0.1)  # the first units are in flight
+        await _until(lambda: _executing(client), "a unit in flight")
         stop.set()
-        t0 = time.monotonic()
-        outcome = await asyncio.wait_for(task, 30)
-        return outcome, time.monotonic() - t0
+        outcome = await task
+        # returned past the cancel timeout while the cancelled units still run: it did not wait for them
+        running_at_return = await _executing(client)
+        at_return = int((st_store.scan(plan, path).states == DONE).sum())
+        # the cancelled tasks' threads run on: once they are all done, they must not have committed
+        await _until(lambda: _zero(client), "the abandoned units' threads to finish")
+        return outcome, running_at_return, at_return
 
-    outcome, seconds = asyncio.run(_with_client(body))
+    outcome, running_at_return, at_return = asyncio.run(_with_client(body))
     assert outcome.kind == "stopped" and outcome.units_left > 0
-    assert seconds < 10
-    at_return = int((st_store.scan(plan, path).states == DONE).sum())
-    time.sleep(3)  # the cancelled tasks' threads ran on: once the lock is gone they must not commit
+    assert running_at_return > 0
     states = st_store.scan(plan, path).states
     assert not np.any(states == FAILED)
-    assert int((states == DONE).sum()) == at_return
-    # a cancelled task that was already running may have committed before the lock was released (dask cannot
-    # stop a running task): at most the units that were in flight, and never fewer than those counted
-    assert outcome.units_computed <= at_return <= outcome.units_computed + 2 * 2 + 2  # + the window (2 threads)
+    assert int((states == DONE).sum()) == at_return == outcome.units_computed == 0
+
+
+async def _zero(client) -> bool:
+    return await _executing(client) == 0
 
 
 def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
@@ -76,23 +108,25 @@ def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
         task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=60,
                                          on_prepared=lambda counts: prepared.set()))
         await asyncio.wait_for(prepared.wait(), 60)
+        await _until(lambda: _executing(client), "a unit in flight")
         abort.set()
-        t0 = time.monotonic()
-        first = await asyncio.wait_for(task, 10)
-        abort_seconds = time.monotonic() - t0
-        await asyncio.sleep(3)  # let the abandoned threads finish (they cannot commit)
+        first = await task
+        done_at_abort = int((st_store.scan(plan, path).states == DONE).sum())
+        await _until(lambda: _zero(client), "the abandoned units' threads to finish")  # (they cannot commit)
+        assert int((st_store.scan(plan, path).states == DONE).sum()) == done_at_abort
         seen = []
         second = await drive(spec, path, client, stop=asyncio.Event(), abort=asyncio.Event(), cancel_timeout=60,
                              on_unit=lambda res, counts: seen.append((res.unit.name, counts["units_done"])))
-        return first, abort_seconds, second, seen
+        return first, done_at_abort, second, seen
 
-    first, abort_seconds, second, seen = asyncio.run(_with_client(body))
-    assert first.kind == "lost" and abort_seconds < 5
+    first, done_at_abort, second, seen = asyncio.run(_with_client(body))
+    assert first.kind == "lost" and done_at_abort < plan.n_units  # it returned without waiting for the run
     assert second.kind == "complete" and second.units_computed == len(seen)
     assert [done for _, done in seen] == list(range(plan.n_units - len(seen) + 1, plan.n_units + 1))
     assert np.all(st_store.scan(plan, path).states == DONE)
 
 
+@pytest.mark.slow
 def test_cancel_through_the_api_is_bounded_by_the_cancel_timeout(tmp_path):
     """A running campaign whose units take far longer than ``--cancel-timeout``: POST .../cancel reaches
     ``cancelled`` within the timeout (plus bookkeeping), not when the units would have finished, and the
@@ -101,31 +135,46 @@ def test_cancel_through_the_api_is_bounded_by_the_cancel_timeout(tmp_path):
 
     state = tmp_path / "state"
     token = add_token(state, "alice")
-    timeout = 2.0
-    spec = tiny_spec(cells=240, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
-                                                                                   "num": 40}, branch=-1)
-    spec["run"]["c1_per_unit"] = 4  # 2 units of 160 points at 479 sites: far longer than the timeout
-    svc = Service(state, "--workers", "2", "--cancel-timeout", str(timeout))
+    spec = long_spec("atlas.zarr", cells=240)  # units of about 14 s at 479 sites: far longer than the 2 s timeout
+    del spec["run"]["store"]  # the service picks the store
+    svc = Service(state, "--workers", "2", "--cancel-timeout", "2")
     try:
-        svc.start()
-        with svc.client(token) as c:
+        svc.start(timeout=300)
+        with svc.client(token) as c, _cluster_client(state) as dc:
             r = c.post("/campaigns", json=spec)
             assert r.status_code == 201, r.text
             cid = r.json()["id"]
             wait_state(c, cid, "running", timeout=60)
-            time.sleep(1.0)  # both units are running on the workers
-            t0 = time.monotonic()
+            wait_for(lambda: _sync_executing(dc) == 2, timeout=300, what="both units running on the workers")
             assert c.post(f"/campaigns/{cid}/cancel").status_code == 202
-            camp = wait_state(c, cid, ("cancelled", "succeeded"), timeout=60)
-            seconds = time.monotonic() - t0
+            camp = wait_state(c, cid, ("cancelled", "succeeded"), timeout=300)
             assert camp["state"] == "cancelled"
-            assert seconds < timeout + 3, f"the cancel took {seconds:.1f} s with a {timeout} s timeout"
+            # cancelled while the abandoned units still run: the cancel did not wait for them
+            assert _sync_executing(dc) > 0
             evs = events(c, cid)
             assert [e["data"]["state"] for e in evs if e["type"] == "state"] == ["running", "cancelling", "cancelled"]
             assert not [e for e in evs if e["type"] == "unit"], "a unit finished before the cancel: too fast a spec"
             store = c.get(f"/campaigns/{cid}/atlas").json()["path"]
-            time.sleep(4)  # the abandoned tasks run on in the workers; the lock is gone, so they must not commit
+            # the abandoned tasks run on in the workers; the lock is gone, so they must not commit
+            wait_for(lambda: _sync_executing(dc) == 0, timeout=600, what="the abandoned units to finish")
             assert committed_units(spec, store) == set()
             assert camp["progress"]["units_done"] == 0
     finally:
         svc.stop()
+
+
+@contextlib.contextmanager
+def _cluster_client(state):
+    """A client of the service's embedded scheduler (its address is in the scheduler file it writes)."""
+    import json
+
+    from distributed import Client
+
+    sched_file = state / "cluster" / "scheduler.json"
+    wait_for(sched_file.exists, timeout=120, what="the embedded scheduler's file")
+    with Client(json.loads(sched_file.read_text())["address"], timeout=60) as client:
+        yield client
+
+
+def _sync_executing(client) -> int:
+    return sum(client.run(_executing_count).values())

@@ -74,18 +74,23 @@ def test_size_estimate_and_limit():
 
 
 def test_a_huge_range_is_refused_by_its_size_without_building_it():
-    # found by schemathesis: {start, stop, num = 10^17} once built the array while validating (MemoryError)
-    import time
+    # found by schemathesis: {start, stop, num = 10^17} once built the array while validating (MemoryError).
+    # "Without building it" is measured in bytes, not seconds: a clock bound fails on a loaded machine.
+    import tracemalloc
 
     d = copy.deepcopy(SMALL_SPEC)
     d["grid"]["c1"] = {"start": 0.1, "stop": 0.9, "num": 10**17}
     d["grid"]["gamma"] = {"start": 0.0, "stop": 1.0, "num": 10**17}
-    t0 = time.perf_counter()
-    s = parse_spec(d)
-    assert s.shape[3] == 10**17 and s.shape[1] == 10**17
-    with pytest.raises(SpecError, match="max_points"):
-        check_size(s)
-    assert time.perf_counter() - t0 < 1.0
+    tracemalloc.start()
+    try:
+        s = parse_spec(d)
+        assert s.shape[3] == 10**17 and s.shape[1] == 10**17
+        with pytest.raises(SpecError, match="max_points"):
+            check_size(s)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 * 2**20, f"{peak} bytes allocated while validating"  # an axis of even 10^6 points is 8 MB
     d["grid"]["c1"] = {"start": -0.1, "stop": 0.9, "num": 10**17}
     with pytest.raises(SpecError, match=r"grid\.c1.*> 0"):
         parse_spec(d)
