@@ -7,12 +7,13 @@ import yaml
 
 from sweep.deploy import job_script, load_cluster_config
 from sweep.errors import InputError
+from tests.conftest import importorskip_unless_ci
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 
 
 def test_slurm_job_script_from_the_shipped_config():
-    pytest.importorskip("dask_jobqueue")
+    importorskip_unless_ci("dask_jobqueue")
     cfg = load_cluster_config(DEPLOY / "slurm" / "cluster.yaml")
     script = job_script(cfg)
     lines = script.splitlines()

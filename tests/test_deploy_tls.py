@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import importorskip_unless_ci
+
 pytestmark = [pytest.mark.cluster]
 
-crypto = pytest.importorskip("cryptography")
+crypto = importorskip_unless_ci("cryptography")
 
 
 def _free_port() -> int:
@@ -140,10 +142,18 @@ def test_client_without_certificates_is_refused(tls_cluster):
     address, env, tmp = tls_cluster
     plain_env = {k: v for k, v in env.items() if k != "DASK_CONFIG"}
     # a plain-TCP connection to the TLS port, and a TLS client with no certificate
+    # the refusal itself, not any non-zero exit (an ImportError or a typo would do too): the connection attempt
+    # fails with the connection error of distributed, reported here as REFUSED and exit code 3
     for target in (address.replace("tls://", "tcp://"), address):
-        code = f"from distributed import Client; Client({target!r}, timeout=5)"
-        r = subprocess.run([sys.executable, "-c", code], env=plain_env, capture_output=True, text=True, timeout=60)
-        assert r.returncode != 0
+        code = ("import sys\nfrom distributed import Client\n"
+                f"try:\n    Client({target!r}, timeout=5)\n"
+                "except (OSError, TypeError) as exc:\n"
+                "    print('REFUSED', type(exc).__name__, exc)\n    sys.exit(3)\n"
+                "print('CONNECTED')\n")
+        r = subprocess.run([sys.executable, "-c", code], env=plain_env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 3 and r.stdout.startswith("REFUSED"), (target, r.stdout, r.stderr)
+        if target.startswith("tls://"):  # no certificate: distributed refuses before any handshake
+            assert "TLS" in r.stdout or "ssl" in r.stdout.lower(), r.stdout
     spec = tmp / "spec2.toml"
     store = tmp / "refused.zarr"
     spec.write_text(SPEC.format(store=store.as_posix()))

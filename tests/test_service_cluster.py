@@ -17,6 +17,7 @@ pytestmark = pytest.mark.cluster
 
 
 def test_embedded_cluster_workers_are_niced_and_closed(tmp_path):
+    base = os.getpriority(os.PRIO_PROCESS, 0)  # the runner may itself be niced: os.nice is relative to it
     cluster = EmbeddedCluster(tmp_path / "cluster", 2, worker_nice=7)
 
     async def body():
@@ -34,12 +35,12 @@ def test_embedded_cluster_workers_are_niced_and_closed(tmp_path):
         assert len(seen) == 2
         procs = [psutil.Process(pid) for pid, _, _ in seen.values()] + [psutil.Process(p) for p in cluster.pids()]
         for _, nice, group in seen.values():
-            assert nice == 7
+            assert nice == min(base + 7, 19)
             if group is not None:  # "/autogroup-123 nice 7"
                 assert group.split()[-1] == "7", group
-        assert os.getpriority(os.PRIO_PROCESS, 0) == 0  # the caller is untouched
+        assert os.getpriority(os.PRIO_PROCESS, 0) == base  # the caller is untouched
         sched = psutil.Process(cluster.scheduler.pid)
-        assert sched.nice() == 0 and os.getsid(sched.pid) != os.getsid(0)
+        assert sched.nice() == base and os.getsid(sched.pid) != os.getsid(0)
         assert cluster.alive()
     finally:
         cluster.close()

@@ -63,6 +63,9 @@ def test_caps_hold_exactly_under_concurrent_submissions(held, tmp_path):
         with held.client(held.tokens[user]) as c:
             return user, c.post("/campaigns", json=spec)
 
+    with held.client(held.tokens["u1"]) as c:  # what other tests of this module left queued (any order)
+        before = c.get("/queue").json()["queued"]
+    assert not [e for e in before if e["owner"] in users], "this test's users must start with an empty queue"
     token_adders = [subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "token", "add", f"extra{k}",
                                       "--state", os.fspath(held.state)], env=child_env(), stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True) for k in range(3)]
@@ -81,7 +84,7 @@ def test_caps_hold_exactly_under_concurrent_submissions(held, tmp_path):
     with held.client(held.tokens["u1"]) as c:
         q = c.get("/queue").json()
         mine = [e for e in q["queued"] if e["owner"] == "u1"]
-        assert len(q["queued"]) == len(users) * USER_MAX_QUEUED and len(mine) == USER_MAX_QUEUED
+        assert len(q["queued"]) == len(before) + len(users) * USER_MAX_QUEUED and len(mine) == USER_MAX_QUEUED
         assert all(e["id"] is None for e in q["queued"] if e["owner"] != "u1")
         assert [e["position"] for e in q["queued"]] == list(range(len(q["queued"])))
         assert q["scheduler_connected"] is False

@@ -102,19 +102,20 @@ def test_unit_chunks_are_the_bytes_xarray_writes(template, tmp_path):
     st_store.create_template(spec.with_store(os.fspath(other)), other, plan)
     import zarr
 
-    zarr.config.set({"array.write_empty_chunks": True})
-    for index in ((0, 0, 0, 0), (1, 0, 0, 2)):
-        unit = plan.unit(index)
-        arrays = _compute(spec, unit)
-        if index[0] == 1:  # and a failed unit: all-NaN float chunks
-            arrays = st_store.failed_arrays(arrays["status"].shape)
-        st_store.write_unit(path, unit, arrays, lock.run_id)
-        ds = xr.Dataset({name: (st_store.DIMS, np.asarray(arrays[name], dtype=dtype)[None, None, None])
-                         for name, dtype in VARIABLES.items()})
-        ds.to_zarr(os.fspath(other), region=unit.region, mode="r+", consolidated=True, zarr_format=3)
-        for name in VARIABLES:
-            ours, theirs = st_store.chunk_file(path, name, unit), st_store.chunk_file(other, name, unit)
-            assert ours.read_bytes() == theirs.read_bytes(), (index, name)
+    # a global zarr setting, restored on the way out (tests after this one must not see it)
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        for index in ((0, 0, 0, 0), (1, 0, 0, 2)):
+            unit = plan.unit(index)
+            arrays = _compute(spec, unit)
+            if index[0] == 1:  # and a failed unit: all-NaN float chunks
+                arrays = st_store.failed_arrays(arrays["status"].shape)
+            st_store.write_unit(path, unit, arrays, lock.run_id)
+            ds = xr.Dataset({name: (st_store.DIMS, np.asarray(arrays[name], dtype=dtype)[None, None, None])
+                             for name, dtype in VARIABLES.items()})
+            ds.to_zarr(os.fspath(other), region=unit.region, mode="r+", consolidated=True, zarr_format=3)
+            for name in VARIABLES:
+                ours, theirs = st_store.chunk_file(path, name, unit), st_store.chunk_file(other, name, unit)
+                assert ours.read_bytes() == theirs.read_bytes(), (index, name)
     a, b = xr.open_zarr(path), xr.open_zarr(other)
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
 
