@@ -154,32 +154,44 @@ def importorskip_unless_ci(name: str):
     return pytest.importorskip(name)
 
 
+def _scheduler_address(sched_file: Path) -> str | None:
+    try:
+        return json.loads(sched_file.read_text())["address"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 @pytest.fixture
 def dask_processes(tmp_path):
-    """A real `dask scheduler` and `dask worker` (2 processes, 1 thread each) on 127.0.0.1; yields the address."""
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
+    """A real `dask scheduler` and `dask worker` (2 processes, 1 thread each) on 127.0.0.1; yields the address.
+
+    The scheduler binds port 0 and reports the port it got in its scheduler file (no probe-then-bind race)."""
     dask = Path(sys.executable).parent / "dask"
     env = child_env()
     log = open(tmp_path / "dask.log", "w")
-    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+    sched_file = tmp_path / "scheduler.json"
+    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                  "--scheduler-file", str(sched_file),
                                   "--dashboard-address", "127.0.0.1:0", "--no-show"],
                                  env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
-                               "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
-                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                              cwd=tmp_path)
+    worker = None
     try:
+        address = wait_for(lambda: _scheduler_address(sched_file), timeout=120, what="the scheduler file")
+        worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                   "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
+                                  env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                  cwd=tmp_path)
         from distributed import Client
 
         with Client(address, timeout=30) as client:
             client.wait_for_workers(2, timeout=60)
         yield address
     finally:
-        for proc in (worker, scheduler):
+        procs = [p for p in (worker, scheduler) if p is not None]
+        for proc in procs:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
-        for proc in (worker, scheduler):
+        for proc in procs:
             try:
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
