@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -87,21 +88,33 @@ class Service:
         self.state = Path(state)
         self.state.mkdir(parents=True, exist_ok=True)
         self.args = args
-        self.port = port or free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.fixed_port = port  # None: the service binds port 0 and the port it got is read from its log
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}" if port else ""
         self.proc: subprocess.Popen | None = None
         self.log_path = self.state / "test-serve.log"
 
     def start(self, *, connected: bool = True, timeout: float = 90) -> Service:
         log = open(self.log_path, "a")
+        offset = log.tell()
+        port = self.fixed_port or 0
         self.proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(self.state),
-                                      "--port", str(self.port), *self.args], stdout=log, stderr=subprocess.STDOUT,
+                                      "--port", str(port), *self.args], stdout=log, stderr=subprocess.STDOUT,
                                      env=child_env(), start_new_session=True)
         log.close()
+        if not self.fixed_port:
+            self.port, self.url = None, ""
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             if self.proc.poll() is not None:
                 raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
+            if not self.url:  # uvicorn logs the port it bound: "Uvicorn running on http://127.0.0.1:PORT"
+                found = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", self.log()[offset:])
+                if found is None:
+                    time.sleep(0.2)
+                    continue
+                self.port = int(found.group(1))
+                self.url = f"http://127.0.0.1:{self.port}"
             try:
                 h = httpx.get(self.url + "/v1/health", timeout=2).json()
                 if h["scheduler"]["connected"] or not connected:
