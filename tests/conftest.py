@@ -134,12 +134,16 @@ def advance_until(proc: subprocess.Popen, predicate, what: str, timeout: float =
     t0 = time.monotonic()
     while True:
         os.killpg(proc.pid, signal.SIGSTOP)
+        checked = time.monotonic()
         if predicate():
             return
-        if proc.poll() is not None or time.monotonic() - t0 > timeout:
+        if proc.poll() is not None or checked - t0 > timeout:
             raise AssertionError(f"the process ended or timed out before {what}")
+        cost = time.monotonic() - checked
         os.killpg(proc.pid, signal.SIGCONT)
-        time.sleep(0.02)
+        # run about as long as a check takes (at least half the time running, so that the cluster's own
+        # start-up timeouts are not eaten by frozen time), in slices short against the whole campaign
+        time.sleep(min(max(0.02, cost), 0.2))
 
 
 def importorskip_unless_ci(name: str):
