@@ -67,7 +67,17 @@ def free_port() -> int:
 
 
 def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
-    """Every variable of a spec's atlas computed in this process, unit by unit, with no dask and no store."""
+    """Every variable of a spec's atlas computed in this process, unit by unit, with no dask and no store.
+
+    With one BLAS thread, as the workers run (``BLAS_ENV``): the comparison is bit for bit, and a threaded
+    BLAS may sum in another order."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _reference_atlas(spec)
+
+
+def _reference_atlas(spec: dict) -> dict[str, np.ndarray]:
     from sweep.plan import make_plan
     from sweep.spec import parse_spec
     from workers.states import VARIABLES
@@ -117,32 +127,76 @@ def wait_for(predicate, timeout: float, interval: float = 0.1, what: str = "cond
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+def advance_until(proc: subprocess.Popen, predicate, what: str, timeout: float = 600) -> None:
+    """Let ``proc``'s session (a driver and its cluster, started with start_new_session=True) run in short
+    slices, frozen with SIGSTOP in between, until ``predicate()`` holds; return with the session frozen
+    (SIGCONT it, or kill it). The gate is an event (files in a store), not a clock: while the predicate is
+    checked nothing can progress, so a campaign cannot finish behind the test's back on a loaded machine."""
+    t0 = time.monotonic()
+    while True:
+        os.killpg(proc.pid, signal.SIGSTOP)
+        checked = time.monotonic()
+        if predicate():
+            return
+        if proc.poll() is not None or checked - t0 > timeout:
+            raise AssertionError(f"the process ended or timed out before {what}")
+        cost = time.monotonic() - checked
+        os.killpg(proc.pid, signal.SIGCONT)
+        # run about as long as a check takes (at least half the time running, so that the cluster's own
+        # start-up timeouts are not eaten by frozen time), in slices short against the whole campaign
+        time.sleep(min(max(0.02, cost), 0.2))
+
+
+def importorskip_unless_ci(name: str):
+    """``pytest.importorskip`` locally; under CI=true a missing extra is an error, never a silent skip."""
+    import importlib
+
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+        try:
+            return importlib.import_module(name)
+        except ImportError as exc:
+            pytest.fail(f"CI=true and the test extra {name!r} is missing: {exc}", pytrace=False)
+    return pytest.importorskip(name)
+
+
+def _scheduler_address(sched_file: Path) -> str | None:
+    try:
+        return json.loads(sched_file.read_text())["address"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 @pytest.fixture
 def dask_processes(tmp_path):
-    """A real `dask scheduler` and `dask worker` (2 processes, 1 thread each) on 127.0.0.1; yields the address."""
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
+    """A real `dask scheduler` and `dask worker` (2 processes, 1 thread each) on 127.0.0.1; yields the address.
+
+    The scheduler binds port 0 and reports the port it got in its scheduler file (no probe-then-bind race)."""
     dask = Path(sys.executable).parent / "dask"
     env = child_env()
     log = open(tmp_path / "dask.log", "w")
-    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+    sched_file = tmp_path / "scheduler.json"
+    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                  "--scheduler-file", str(sched_file),
                                   "--dashboard-address", "127.0.0.1:0", "--no-show"],
                                  env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
-                               "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
-                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                              cwd=tmp_path)
+    worker = None
     try:
+        address = wait_for(lambda: _scheduler_address(sched_file), timeout=120, what="the scheduler file")
+        worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                   "--host", "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
+                                  env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                  cwd=tmp_path)
         from distributed import Client
 
         with Client(address, timeout=30) as client:
             client.wait_for_workers(2, timeout=60)
         yield address
     finally:
-        for proc in (worker, scheduler):
+        procs = [p for p in (worker, scheduler) if p is not None]
+        for proc in procs:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
-        for proc in (worker, scheduler):
+        for proc in procs:
             try:
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
