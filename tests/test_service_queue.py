@@ -1,7 +1,8 @@
 """The queue without computing: a real `sweep serve` whose scheduler is unreachable and whose queue is held.
 
 Caps hold exactly under concurrent submissions from several users (429 with Retry-After past them, no
-500, no "database is locked"); a second active submission of a spec is 409 naming the first; cancel
+500, no "database is locked"); a user's second active submission of a spec is 409 naming their own
+campaign, another user's gets a campaign of its own; cancel
 of a queued campaign; delete; resubmit; the queue survives a restart; /health says the scheduler is
 lost; a non-loopback bind is refused while no token exists.
 """
@@ -92,18 +93,22 @@ def test_caps_hold_exactly_under_concurrent_submissions(held, tmp_path):
     assert "database is locked" not in log and "Traceback" not in log
 
 
-def test_second_active_submission_of_a_spec_is_409_naming_the_first(held):
+def test_a_users_second_active_submission_is_409_naming_only_their_own(held):
     spec = tiny_spec(cells=12, h=[0.2])
     with held.client(held.tokens["u5"]) as a, held.client(held.tokens["u6"]) as b:
         first = a.post("/campaigns", json=spec)
         assert first.status_code == 201
         cid = first.json()["id"]
-        for client in (a, b):
-            r = client.post("/campaigns", json=spec)
-            assert r.status_code == 409 and r.json()["campaign_id"] == cid and cid in r.json()["detail"]
-        a.post(f"/campaigns/{cid}/cancel")
-        wait_state(a, cid, "cancelled", timeout=10)
-        assert b.post("/campaigns", json=spec).status_code == 201  # no longer active
+        again = a.post("/campaigns", json=spec)  # the owner's own duplicate: 409 naming their campaign
+        assert again.status_code == 409 and again.json()["campaign_id"] == cid and cid in again.json()["detail"]
+        other = b.post("/campaigns", json=spec)  # another user's identical spec: a campaign of its own
+        assert other.status_code == 201
+        oid = other.json()["id"]
+        assert oid != cid and cid not in other.text
+        for client, c in ((a, cid), (b, oid)):
+            client.post(f"/campaigns/{c}/cancel")
+            wait_state(client, c, "cancelled", timeout=10)
+        assert a.post("/campaigns", json=spec).status_code == 201  # no longer active
 
 
 def test_cancel_queued_delete_and_resubmit(held):
