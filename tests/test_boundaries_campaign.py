@@ -36,6 +36,10 @@ def traced(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bnd")
     spec = spec_dict(tmp / "atlas.zarr", **GRID)
     spec["run"]["c1_per_unit"] = 6
+    # 24 cells, not the suite's usual 12: on 12 cells the s = -1 boundary still moves with the lattice size, so the
+    # verdict puts finite-size and unresolved points between the stable and the unstable ones (on 24 and more
+    # cells the stable region meets the converged instability directly, the edges this test traces)
+    spec["lattice"]["cells"] = 24
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                       env=dict(BLAS_ENV)) as cluster, Client(cluster) as client:
         store = run_campaign(spec, client=client, progress=False, say=None).store
