@@ -143,7 +143,9 @@ def test_queue_survives_a_restart_without_gaps(held):
 
 
 def test_non_loopback_bind_needs_a_token(tmp_path):
-    r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", str(free_port()))
+    # behind a TLS proxy (so plain HTTP is not the reason): still refused while no token exists
+    r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", str(free_port()),
+              "--behind-tls-proxy")
     assert r.returncode == 2 and "refusing to bind" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
