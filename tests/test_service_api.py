@@ -317,6 +317,7 @@ def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
     long_a1 = slow(0.071)
     long_a1["lattice"]["cells"] = 40
     long_a1["grid"]["omega"] = {"start": -0.1, "stop": 0.6, "num": 40}
+    long_a1["verdict"] = {"factors": []}  # no larger lattices: 40 cells x 4 would be over the service's --max-cells 50
     a1 = alice.post("/campaigns", json=long_a1).json()["id"]
     wait_state(alice, a1, "running", timeout=120)
     b1 = bob.post("/campaigns", json=slow(0.074)).json()["id"]
