@@ -7,46 +7,21 @@ Not a test module itself (it holds no tests); the ``test_`` prefix keeps it with
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
-
-import httpx
 
 from tests.test_service_support import Service, child_env, free_port, kill_group
 
 
 class EnvService(Service):
-    """`sweep serve` with extra environment variables, optionally run through ``python WRAPPER`` (which must
-    end by running ``sweep.cli.main`` with the arguments it was given)."""
-
-    def __init__(self, *args, env: dict[str, str] | None = None, wrapper: Path | None = None, **kw):
-        super().__init__(*args, **kw)
-        self.env, self.wrapper = env or {}, wrapper
+    """`sweep serve` with extra environment variables, optionally run through ``python WRAPPER`` (see
+    :class:`tests.test_service_support.Service`), given 300 s to come up (a loaded machine)."""
 
     def start(self, *, connected: bool = True, timeout: float = 300) -> Service:
-        log = open(self.log_path, "a")
-        entry = [os.fspath(self.wrapper)] if self.wrapper else ["-m", "sweep.cli"]
-        self.proc = subprocess.Popen([sys.executable, *entry, "serve", "--state", os.fspath(self.state),
-                                      "--port", str(self.port), *self.args], stdout=log, stderr=subprocess.STDOUT,
-                                     env=child_env(**self.env), start_new_session=True)
-        log.close()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
-            try:
-                h = httpx.get(self.url + "/v1/health", timeout=2).json()
-                if h["scheduler"]["connected"] or not connected:
-                    return self
-            except (httpx.HTTPError, ValueError):
-                pass
-            time.sleep(0.2)
-        raise AssertionError(f"sweep serve did not come up in {timeout} s:\n{self.log()[-3000:]}")
+        return super().start(connected=connected, timeout=timeout)
 
 
 @contextlib.contextmanager

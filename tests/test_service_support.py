@@ -82,9 +82,14 @@ def stop_process(proc: subprocess.Popen, timeout: float = 20) -> None:
 
 
 class Service:
-    """`sweep serve` on 127.0.0.1 in its own session; logs in ``state/test-serve.log``."""
+    """`sweep serve` on 127.0.0.1 in its own session; logs in ``state/test-serve.log``.
 
-    def __init__(self, state: Path, *args: str, port: int | None = None):
+    ``env``: extra environment variables; ``wrapper``: run ``python WRAPPER serve ...`` instead of ``python -m
+    sweep.cli serve ...`` (the wrapper must end by running ``sweep.cli.main`` with the arguments it was given)."""
+
+    def __init__(self, state: Path, *args: str, port: int | None = None, env: dict[str, str] | None = None,
+                 wrapper: Path | None = None):
+        self.env, self.wrapper = env or {}, wrapper
         self.state = Path(state)
         self.state.mkdir(parents=True, exist_ok=True)
         self.args = args
@@ -98,9 +103,10 @@ class Service:
         log = open(self.log_path, "a")
         offset = log.tell()
         port = self.fixed_port or 0
-        self.proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(self.state),
+        entry = [os.fspath(self.wrapper)] if self.wrapper else ["-m", "sweep.cli"]
+        self.proc = subprocess.Popen([sys.executable, *entry, "serve", "--state", os.fspath(self.state),
                                       "--port", str(port), *self.args], stdout=log, stderr=subprocess.STDOUT,
-                                     env=child_env(), start_new_session=True)
+                                     env=child_env(**self.env), start_new_session=True)
         log.close()
         if not self.fixed_port:
             self.port, self.url = None, ""
