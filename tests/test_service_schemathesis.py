@@ -37,7 +37,7 @@ def fuzz_service(tmp_path_factory):
     token = add_token(state, "fuzz")
     # nothing computes (the scheduler is unreachable): generated specs only queue, up to the caps
     service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-points", "2000",
-                      "--max-cells", "20", "--user-max-queued", "5")
+                      "--max-cells", "40", "--user-max-queued", "5")  # 9 cells x the verdict's 4
     service.token = token
     try:
         service.start(connected=False)

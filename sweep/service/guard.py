@@ -219,15 +219,18 @@ class Guard:
         self._closed = not is_open  # once a token was added the service never becomes open again
         return is_open
 
-    def host_ok(self, value: str | None) -> bool:
+    def host_ok(self, value: str | None, bound: int | None = None) -> bool:
+        """``value`` names this service: a loopback or the bound host, and the bound port (``bound``: the port
+        the server socket really has, for a service started with ``--port 0``)."""
         if not value:
             return False
         host, port = _split_host(value)
-        return host in self.hosts and (port is None or not self.port or port == self.port)
+        expected = self.port or bound
+        return host in self.hosts and (port is None or not expected or port == expected)
 
-    def origin_ok(self, value: str) -> bool:
+    def origin_ok(self, value: str, bound: int | None = None) -> bool:
         scheme, sep, rest = value.partition("://")
-        return bool(sep) and scheme in ("http", "https") and self.host_ok(rest)
+        return bool(sep) and scheme in ("http", "https") and self.host_ok(rest, bound)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -240,13 +243,14 @@ class Guard:
         problem = None
         if self.open_mode():
             host = headers.get(b"host", b"").decode("latin-1")
-            if not self.host_ok(host):
+            bound = (scope.get("server") or (None, None))[1]
+            if not self.host_ok(host, bound):
                 problem = (421, "Misdirected request", f"`Host` {host[:100]!r} is not this service's address (while "
                            f"no token exists the service answers only to its loopback address)")
             elif method not in SAFE_METHODS:
                 origin = headers.get(b"origin")
                 site = headers.get(b"sec-fetch-site", b"").decode("latin-1")
-                if (origin is not None and not self.origin_ok(origin.decode("latin-1"))) or \
+                if (origin is not None and not self.origin_ok(origin.decode("latin-1"), bound)) or \
                         site in ("cross-site", "same-site"):
                     problem = (403, "Forbidden", "a cross-site request to an open service (no token exists)")
         if problem is None:
