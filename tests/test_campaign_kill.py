@@ -157,8 +157,10 @@ def test_ctrl_c_stops_cleanly_and_resume_continues(tmp_path, reference):
     try:
         advance_until(driver, lambda: _done(plan, path) >= 2, "2 committed units")
         assert _done(plan, path) < plan.n_units  # frozen mid-campaign
-        os.killpg(driver.pid, signal.SIGINT)  # what a terminal does on Ctrl-C: the whole process group
-        os.killpg(driver.pid, signal.SIGCONT)  # (delivered as the session wakes up)
+        # wake the session, then what a terminal does on Ctrl-C: SIGINT to the whole process group (a SIGINT
+        # queued while the session was stopped was seen lost once; the units left cannot finish in between)
+        os.killpg(driver.pid, signal.SIGCONT)
+        os.killpg(driver.pid, signal.SIGINT)
         _, err = driver.communicate(timeout=300)
     finally:
         kill_tree(driver)

@@ -136,9 +136,17 @@ def atlas_of(c, cid: str) -> xr.Dataset:
 
 
 def hover(pg, branch: int, omega: float, c1: float) -> dict:
-    cell = pg.evaluate_handle("([b, w, c]) => [...document.querySelectorAll(`svg[data-branch='${b}'] rect.cell`)]"
-                              ".find(r => +r.dataset.omega === w && +r.dataset.c1 === c)", [branch, omega, c1])
-    cell.as_element().hover()
+    from playwright.sync_api import Error as PlaywrightError
+
+    for attempt in range(5):  # the page may redraw the heatmap (a late event) between the look-up and the hover
+        cell = pg.evaluate_handle("([b, w, c]) => [...document.querySelectorAll(`svg[data-branch='${b}'] rect.cell`)]"
+                                  ".find(r => +r.dataset.omega === w && +r.dataset.c1 === c)", [branch, omega, c1])
+        try:
+            cell.as_element().hover()
+            break
+        except PlaywrightError as exc:
+            if "not attached" not in str(exc) or attempt == 4:
+                raise
     pg.wait_for_selector("#tip:not([hidden])")
     return numbers(pg.inner_text("#tip"))
 

@@ -33,7 +33,10 @@ import xarray as xr
 url, token = sys.argv[1], os.environ["READER_TOKEN"]
 ds = xr.open_zarr(url, storage_options={"headers": {"Authorization": f"Bearer {token}"}})
 assert os.getcwd() == sys.argv[2]
-sys.stdout.write(base64.b64encode(pickle.dumps(ds.load())).decode())
+status = ds["status"].load()  # the commit markers first: a unit marked committed here has all its data written
+out = ds.load()
+out["status"] = status
+sys.stdout.write(base64.b64encode(pickle.dumps(out)).decode())
 """
 
 
