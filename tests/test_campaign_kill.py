@@ -86,8 +86,10 @@ def _start_driver(tmp_path):
     plan = make_plan(parse_spec(spec))
     spec_file = write_spec(tmp_path / "spec.json", spec)
     cmd = sweep_cmd("run", str(spec_file), "--workers", "2", "--dashboard", "none", "--no-progress")
+    # SIGINT back to its default in the driver, as for a terminal's foreground job: a test run started in the
+    # background of a non-interactive shell inherits SIGINT ignored, and Python keeps an ignored SIGINT ignored
     driver = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              start_new_session=True)
+                              start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return spec, path, plan, driver
 
 
