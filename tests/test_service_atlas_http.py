@@ -110,7 +110,9 @@ def test_a_running_atlas_over_http_shows_the_committed_units(svc, tmp_path):
         region = unit.region
         seen = remote.status.isel(region).values
         if (seen != 0).all():  # committed: identical to the disk (a committed unit is never rewritten)
-            xr.testing.assert_identical(remote[names].isel(region), after[names].isel(region))
+            ours, theirs = remote[names].isel(region), after[names].isel(region)
+            ours.attrs, theirs.attrs = {}, {}  # the global attributes (the `updated` time) move as units commit
+            xr.testing.assert_identical(ours, theirs)
             committed += 1
         else:  # not committed when the remote read it: all not_computed, and not committed before it
             assert (seen == 0).all(), unit
