@@ -121,7 +121,12 @@ def test_a_running_atlas_over_http_shows_the_committed_units(svc, tmp_path):
     assert committed >= 1
     if (after.status.values == 0).any():
         assert committed < plan.n_units, "a running campaign: some units are not computed over HTTP either"
-    xr.testing.assert_identical(remote.coords.to_dataset(), after.coords.to_dataset())
+    ours, theirs = remote.coords.to_dataset(), after.coords.to_dataset()
+    moving = {"updated"}  # the time of the last commit: it moves between the two reads
+    assert {k: v for k, v in ours.attrs.items() if k not in moving} == \
+        {k: v for k, v in theirs.attrs.items() if k not in moving}
+    ours.attrs, theirs.attrs = {}, {}
+    xr.testing.assert_identical(ours, theirs)
     c.post(f"/campaigns/{cid}/cancel")
     wait_state(c, cid, ["cancelled", "succeeded"], timeout=600)
 
