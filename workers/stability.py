@@ -22,15 +22,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import get_lapack_funcs, solve_banded
 
+from workers import spectrum_tridiagonal as _tri
 from workers.lattice import Lattice, linearization_banded, linearization_dense
 from workers.spectrum_structured import Tracker, ba_bands, bands_to_dense, structured_sigma
 
 __all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_index", "TIE", "SPECTRUM_METHODS",
            "Tracker"]
 
-# how sigma in eig(B A) is computed on the phase-locked path: LAPACK's dense eigenvalues (the reference) or
-# the certified O(M)-per-eigenvalue iteration of workers.spectrum_structured (dense where it cannot certify)
-SPECTRUM_METHODS = ("dense", "structured")
+# how sigma in eig(B A) is computed on the phase-locked path: LAPACK's dense eigenvalues (the reference), the
+# O(M^2) tridiagonal reduction with a certified max Re lambda of workers.spectrum_tridiagonal, or the
+# simultaneous iteration of workers.spectrum_structured (both dense where they cannot certify)
+SPECTRUM_METHODS = ("dense", "tridiagonal", "structured")
 
 TIE = 1e-9
 
@@ -115,7 +117,9 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     lambda = -Gamma +- sqrt(Gamma^2 - sigma), sigma in eig(B A).
 
     ``method`` picks how sigma in eig(B A) is computed (:data:`SPECTRUM_METHODS`): ``"dense"`` is LAPACK's
-    eigenvalues of the M x M matrix (the reference); ``"structured"`` is the certified simultaneous iteration
+    eigenvalues of the M x M matrix (the reference); ``"tridiagonal"`` the O(M^2) structure-preserving
+    reduction of :mod:`workers.spectrum_tridiagonal` with max Re lambda certified to 1e-10 against B A itself
+    (dense where it cannot certify); ``"structured"`` is the certified simultaneous iteration
     of :mod:`workers.spectrum_structured`, warm-started from ``tracker`` (the previous points of the same
     omega line), dense where it cannot certify. Both return all 2M eigenvalues. The leading eigenmode comes
     from inverse iteration with a banded LU of B A (O(M)), whatever the method.
@@ -128,6 +132,11 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     bands = ba_bands(a_diag, b_diag, lat.kappa)
     if method == "dense":
         sigma = np.linalg.eigvals(bands_to_dense(bands))
+    elif method == "tridiagonal":
+        sigma, info = _tri.certified_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0)
+        if sigma is None:
+            _tri._fail(info)
+            sigma = np.linalg.eigvals(bands_to_dense(bands))
     else:
         sigma, _ = structured_sigma(bands, nu, tracker)
     if chi == 0.0:

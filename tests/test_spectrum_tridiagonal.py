@@ -1,0 +1,106 @@
+"""The tridiagonal spectrum path (workers.spectrum_tridiagonal) against LAPACK's dense eigenvalues.
+
+Independent computations: ``numpy.linalg.eigvals`` of the dense B A (max Re lambda to 1e-9, the leading
+eigenvalue's type) on random indefinite pairs and on lines of both branches, conservative and driven, across
+the stability boundaries and up to the band edge, 20 to 400 cells; the certificate against a matrix the
+reduction did not see; the exact phase mode of the conservative case.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workers import spectrum_structured as ss
+from workers import spectrum_tridiagonal as tri
+from workers import status as st
+from workers.states import solve_line
+
+
+def _max_re(sigma, gamma):
+    lam = -gamma + np.sqrt(gamma * gamma - np.asarray(sigma, dtype=complex))
+    j = int(np.argmax(lam.real))
+    return float(lam.real[j]), abs(lam.imag[j]) > 1e-7
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("gamma", [0.0, 0.04, 0.5])
+def test_random_indefinite_pairs_agree_with_dense(seed, gamma):
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(5, 120))
+    a, b, kap = rng.normal(size=m), rng.normal(size=m), rng.uniform(0.3, 1.0, m - 1)
+    bands = ss.ba_bands(a, b, kap)
+    ref = np.linalg.eigvals(ss.bands_to_dense(bands))
+    assert np.any(ref.imag != 0)  # complex pairs: the case that needs the hyperbolic rotations
+    sigma, info = tri.certified_sigma(a, b, kap, bands, gamma)
+    if sigma is None:  # allowed (the caller computes densely), but not for these small, benign cases
+        pytest.fail(f"not certified: {info}")
+    assert sigma.size == m
+    mr, cplx = _max_re(sigma, gamma)
+    mr_ref, cplx_ref = _max_re(ref, gamma)
+    assert abs(mr - mr_ref) <= 1e-9
+    assert cplx == cplx_ref
+    # every eigenvalue, not only the leading one, is found (coarsely: the far ones are not polished)
+    key = lambda v: np.lexsort((np.round(v.imag, 4), np.round(v.real, 4)))  # noqa: E731
+    assert np.allclose(np.sort_complex(sigma), np.sort_complex(ref), atol=1e-5) or \
+        np.allclose(sigma[key(sigma)], ref[key(ref)], atol=1e-5)
+
+
+def test_the_certificate_is_against_b_a_itself():
+    """Approximations from one pair, certified against the band of another: never a wrong answer."""
+    rng = np.random.default_rng(7)
+    m = 40
+    a, b, kap = rng.normal(size=m), rng.normal(size=m), rng.uniform(0.3, 1.0, m - 1)
+    other = ss.ba_bands(a + 0.05 * rng.normal(size=m), b, kap)
+    ref = np.linalg.eigvals(ss.bands_to_dense(other))
+    for gamma in (0.0, 0.1):
+        sigma, _ = tri.certified_sigma(a, b, kap, other, gamma)
+        if sigma is not None:  # polished to the true eigenvalues of `other`, or refused
+            assert abs(_max_re(sigma, gamma)[0] - _max_re(ref, gamma)[0]) <= 1e-9
+
+
+LINES = [  # (c1, h, gamma, branch, cells, omega): conservative and driven, both branches, boundaries, band edge
+    (0.6, 0.0, 0.0, 1, 20, np.linspace(0.01, 0.39, 20)),      # up to the band edge nu -> c2 - c1 = 0.4
+    (0.45, 0.0, 0.0, 1, 100, np.linspace(0.02, 0.2, 12)),     # finite-size oscillatory instabilities
+    (0.6, 0.05, 0.04, -1, 50, np.linspace(0.33, 0.35, 12)),   # across the s = -1 boundary omega ~ 0.3394
+    (0.6, 0.05, 0.04, 1, 100, np.linspace(0.05, 0.42, 10)),
+    (0.85, -0.05, 0.04, -1, 60, np.linspace(0.0, 0.15, 12)),  # narrow gap, near the band edge
+]
+
+
+@pytest.mark.parametrize("line", LINES, ids=[f"c1={x[0]},h={x[1]},s={x[3]},N={x[4]}" for x in LINES])
+def test_tridiagonal_equals_dense_on_lines(line):
+    c1, h, gamma, branch, cells, omega = line
+    dense = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False).arrays
+    before = dict(tri.STATS)
+    fast = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False, spectrum="tridiagonal").arrays
+    ok = dense["status"] == st.OK
+    assert ok.sum() >= 8
+    np.testing.assert_array_equal(fast["status"], dense["status"])
+    np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
+    assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
+    points = tri.STATS["points"] - before["points"]
+    fallbacks = tri.STATS["fallback"] - before["fallback"]
+    assert points >= ok.sum() and fallbacks <= 0.2 * points
+
+
+def test_phase_mode_is_exactly_zero():
+    """Conservative: A phi = 0, sigma = 0 exactly; max Re lambda is 0 (not sqrt(round-off)) where stable."""
+    omega = np.linspace(0.01, 0.3, 15)
+    a = solve_line(omega, 0.3, 0.0, 0.0, 1, cells=30, spectrum="tridiagonal", with_mode=False).arrays
+    b = solve_line(omega, 0.3, 0.0, 0.0, 1, cells=30, with_mode=False).arrays
+    ok = b["status"] == st.OK
+    np.testing.assert_allclose(a["max_re_lambda"][ok], b["max_re_lambda"][ok], atol=1e-9)
+    assert np.all(a["max_re_lambda"][ok] >= 0)
+
+
+@pytest.mark.slow
+def test_tridiagonal_equals_dense_at_400_cells():
+    """The largest lattice of the issue, both branches, near the s = -1 boundary and in the s = +1 instability."""
+    for branch, omega in ((-1, np.array([0.30, 0.339, 0.34])), (1, np.array([0.1, 0.3]))):
+        dense = solve_line(omega, 0.6, 0.05, 0.04, branch, cells=400, with_mode=False).arrays
+        fast = solve_line(omega, 0.6, 0.05, 0.04, branch, cells=400, with_mode=False, spectrum="tridiagonal").arrays
+        ok = dense["status"] == st.OK
+        assert ok.sum() >= 2
+        np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
+        assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)

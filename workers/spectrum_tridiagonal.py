@@ -1,0 +1,723 @@
+"""All eigenvalues of B A (A, B symmetric tridiagonal) in O(M^2): a structure-preserving tridiagonal reduction.
+
+The phase-locked stability problem (PHYSICS.md section 2) needs sigma in eig(B A), with A, B symmetric
+tridiagonal and neither definite. This module computes all M eigenvalues in O(M^2) instead of LAPACK's
+O(M^3) dense Hessenberg QR, in four steps (numba kernels):
+
+1. **Factor** one of the two tridiagonals as F = R J R^T (R = L |D|^(1/2) lower bidiagonal from the
+   LDL^T factorization without pivoting, J = sign(D)). sigma(B A) = sigma(A B), and the factorization may be
+   run from either end (a reversal of the site order), so four candidates (A or B, top-down or bottom-up) are
+   formed in O(M) and the one with the smallest element growth max_i (|L||D||L|^T)_ii / max |F_ij| is used.
+   Then, with G the other tridiagonal, G F = G R J R^T is similar to S J, S = R^T G R **symmetric
+   pentadiagonal**: sigma(B A) are the eigenvalues of the symmetric indefinite pencil (S, J).
+2. **Reduce** (S, J) to (T, J~), T symmetric tridiagonal, J~ a signature, by bulge chasing (the band
+   reduction of Schwarz/Rutishauser) with J-orthogonal 2 x 2 transformations: Givens rotations where the two
+   signs agree, hyperbolic rotations where they differ (with a swap of the two signs when the element to zero
+   is the larger one) -- Tisseur, "Tridiagonal-diagonal reduction of symmetric indefinite pairs", SIAM J.
+   Matrix Anal. Appl. 26 (2004) 215-232. About M^2/4 rotations of O(1) work each. The condition number of the
+   worst hyperbolic rotation is kept; above ``MAX_HYPERBOLIC_COND`` the point is given up (dense fallback).
+3. **Eigenvalues** of the real tridiagonal J~ T (diagonal d_i, products of the off-diagonals e2_i, negative
+   where the two signs differ), which is diagonally similar to a complex symmetric tridiagonal: the rational
+   (square-root free) QL iteration of EISPACK's TQLRAT run in complex arithmetic (as Cullum and Willoughby's
+   CMTQL1 runs TQL1), O(M) per iteration, about two iterations per eigenvalue.
+4. **Certificate against B A itself.** The hyperbolic rotations are often ill-conditioned here (1e4 to 1e6
+   on the edge-soliton lines), and the complex QL is not backward stable, so steps 1-3 give eigenvalues good
+   to only 1e-9 .. 1e-6. They are paired into reals and conjugate pairs and checked against det(z - B A) of
+   the pentadiagonal B A (a banded LU, O(M) per evaluation, real arithmetic at real z) by the Weierstrass
+   corrections W_i = q(z_i) / prod_{j != i} (z_i - z_j): the union of the disks |z - z_i| <= M |W_i| holds
+   every eigenvalue of B A, and a component of k disks holds exactly k (the inclusion theorem of
+   Braess-Hadeler / Carstensen). From the disks follows an upper bound of max Re lambda over all eigenvalues
+   (:func:`_bounds`); the roots whose disks could lift it by more than ``LAMBDA_TOL`` = 1e-10, or leave the
+   leading eigenvalue's type open, are polished by Weierstrass steps (quadratic convergence), the other
+   corrections updated exactly in O(M) per moved root. :func:`certified_sigma` returns the eigenvalues only
+   with that bound met; otherwise None, and ``workers.stability`` computes the point densely (counted in
+   :data:`STATS`). So no eigenvalue of B A, unstable or not, can be missed by more than the bound: far from
+   the leading one the roots may be coarse (their disks are then large, but far below the top).
+
+The certificate is exact up to the rounding of the O(M) determinant evaluations, the assumption any
+floating-point eigensolver makes about its backward error. :func:`tridiagonal_sigma` (steps 1-3, then the
+same test against the tridiagonal's own characteristic polynomial) is kept as a diagnostic of the reduction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["certified_sigma", "tridiagonal_sigma", "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND", "STATS",
+           "FAIL_REASONS"]
+
+MAX_GROWTH = 1e6  # largest accepted element growth of the LDL^T factorization
+# largest accepted condition number of one hyperbolic rotation: only a breakdown guard, the certificate checks the rest
+MAX_HYPERBOLIC_COND = 1e12
+MAX_QL_ITER = 40  # QL iterations per eigenvalue before giving up
+# QL deflates an off-diagonal below this times the norm: the deflated eigenvalues move by about its square over
+# the gap (rational QL), and the Weierstrass polish against B A fixes the rest
+QL_DEFLATE = 1e-9
+TRACE_RTOL = 1e-9  # the trace identities, relative to M * scale (scale**2 for the squares)
+LAMBDA_TOL = 1e-10  # max Re lambda is certified to this (absolute)
+PAIR_TOL = 1e-8  # |Im z| below this (relative) makes a QL eigenvalue a real root
+MAX_POLISH = 4  # rounds of Weierstrass steps on the roots that matter
+MAX_POLISHED = 64  # more roots to polish than this in one round: one full Jacobi step instead
+
+# return codes of the kernel
+OK, FAIL_GROWTH, FAIL_HYPERBOLIC, FAIL_QL, FAIL_PAIRING, FAIL_TRACE = 0, 1, 2, 3, 4, 5
+FAIL_REASONS = {FAIL_GROWTH: "growth", FAIL_HYPERBOLIC: "hyperbolic", FAIL_QL: "ql", FAIL_PAIRING: "pairing",
+                FAIL_TRACE: "trace"}
+STATS = {"points": 0, "fallback": 0, "growth": 0, "hyperbolic": 0, "ql": 0, "pairing": 0, "trace": 0,
+         "radius": 0}
+
+_KERNEL = None
+
+
+def _kernel():
+    """Compile (once, cached on disk) the numba kernel."""
+    global _KERNEL
+    if _KERNEL is not None:
+        return _KERNEL
+    from numba import njit
+
+    @njit(cache=True)
+    def ldl(f, kap):
+        """LDL^T of the symmetric tridiagonal (diag f, off kap): pivots d, multipliers l, element growth."""
+        m = f.size
+        d = np.empty(m)
+        lm = np.zeros(m)
+        d[0] = f[0]
+        big = 0.0
+        for i in range(m):
+            big = max(big, abs(f[i]))
+        for i in range(m - 1):
+            big = max(big, abs(kap[i]))
+        grow = abs(d[0])
+        for i in range(m - 1):
+            if d[i] == 0.0:
+                return d, lm, np.inf
+            lm[i] = kap[i] / d[i]
+            d[i + 1] = f[i + 1] - lm[i] * kap[i]
+            g = abs(d[i + 1]) + lm[i] * lm[i] * abs(d[i])
+            if g > grow:
+                grow = g
+        return d, lm, grow / max(big, 1e-300)
+
+    @njit(cache=True)
+    def rotate(s, p, g11, g12, g21, g22):
+        """S <- G^T S G in the plane (p, p + 1); ``s`` is the lower band, s[i, k] = S[i, i - k], k = 0..3."""
+        m = s.shape[0]
+        q = p + 1
+        # the 2 x 2 block
+        a = s[p, 0]
+        b = s[q, 1]
+        c = s[q, 0]
+        # G^T [[a, b], [b, c]] G
+        t11 = g11 * a + g21 * b
+        t12 = g11 * b + g21 * c
+        t21 = g12 * a + g22 * b
+        t22 = g12 * b + g22 * c
+        s[p, 0] = t11 * g11 + t12 * g21
+        s[q, 1] = t11 * g12 + t12 * g22
+        s[q, 0] = t21 * g12 + t22 * g22
+        # columns p, q in the rows above (S[p, i], S[q, i], i < p) ...
+        for i in range(max(0, p - 3), p):
+            x = s[p, p - i]
+            y = s[q, q - i] if q - i <= 3 else 0.0
+            s[p, p - i] = g11 * x + g21 * y
+            if q - i <= 3:
+                s[q, q - i] = g12 * x + g22 * y
+        # ... and in the rows below (S[i, p], S[i, q], i > q)
+        for i in range(q + 1, min(m, p + 4)):
+            x = s[i, i - p]
+            y = s[i, i - q]
+            s[i, i - p] = g11 * x + g21 * y
+            s[i, i - q] = g12 * x + g22 * y
+
+    @njit(cache=True)
+    def zero(s, sig, p, col):
+        """Zero S[p + 1, col] against S[p, col] by a J-orthogonal rotation in the plane (p, p + 1).
+
+        Returns the condition number of the rotation (1 for a Givens rotation), inf on breakdown.
+        """
+        q = p + 1
+        x = s[p, p - col]
+        y = s[q, q - col]
+        if y == 0.0:
+            return 1.0
+        if sig[p] == sig[q]:
+            r = np.hypot(x, y)
+            c = x / r
+            sn = y / r
+            rotate(s, p, c, -sn, sn, c)
+            s[p, p - col] = r
+            s[q, q - col] = 0.0
+            return 1.0
+        ax = abs(x)
+        ay = abs(y)
+        if ax == ay:
+            return np.inf
+        if ax > ay:
+            t = -y / x
+            ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
+            sh = t * ch
+            rotate(s, p, ch, sh, sh, ch)
+            s[p, p - col] = ch * x + sh * y
+        else:
+            t = -x / y
+            ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
+            sh = t * ch
+            rotate(s, p, sh, ch, ch, sh)
+            s[p, p - col] = sh * x + ch * y
+            tmp = sig[p]
+            sig[p] = sig[q]
+            sig[q] = tmp
+        s[q, q - col] = 0.0
+        at = abs(t)
+        return (1.0 + at) / (1.0 - at)
+
+    @njit(cache=True)
+    def reduce_pencil(s, sig, max_cond):
+        """(S, J) pentadiagonal-diagonal -> (T, J~) tridiagonal-diagonal by bulge chasing, in place."""
+        m = s.shape[0]
+        worst = 1.0
+        for k in range(m - 2):
+            # zero S[k + 2, k] in the plane (k + 1, k + 2), then chase the bulge S[c + 3, c] down
+            if s[k + 2, 2] == 0.0:
+                continue
+            kc = zero(s, sig, k + 1, k)
+            if kc > worst:
+                worst = kc
+                if worst > max_cond:
+                    return worst
+            c = k + 1
+            while c + 3 < m:
+                if s[c + 3, 3] == 0.0:
+                    break
+                kc = zero(s, sig, c + 2, c)
+                if kc > worst:
+                    worst = kc
+                    if worst > max_cond:
+                        return worst
+                c += 2
+        return worst
+
+    @njit(cache=True)
+    def tqlrat(d, e2, max_iter):
+        """Eigenvalues of the tridiagonal with diagonal d and squared off-diagonals e2 (e2[i] couples i, i+1),
+        complex arithmetic, EISPACK TQLRAT. In place on d; returns False if an eigenvalue did not converge."""
+        n = d.size
+        e = np.empty(n, dtype=np.complex128)
+        for i in range(n - 1):
+            e[i] = e2[i]
+        e[n - 1] = 0.0
+        f = 0.0 + 0.0j
+        t = 0.0
+        machep = QL_DEFLATE
+        b = 0.0
+        c = 0.0
+        for ll in range(n):
+            j = 0
+            h = abs(d[ll]) + np.sqrt(abs(e[ll]))
+            if t < h:
+                t = h
+                b = t * machep
+                c = b * b
+            m = ll
+            while m < n - 1:
+                if abs(e[m]) <= c:
+                    break
+                m += 1
+            if m != ll:
+                while True:
+                    if j == max_iter:
+                        return False
+                    j += 1
+                    l1 = ll + 1
+                    s = np.sqrt(e[ll])
+                    g = d[ll]
+                    p = (d[l1] - g) / (2.0 * s)
+                    r = np.sqrt(p * p + 1.0)
+                    # the sign of r that makes |p + r| the larger
+                    if (p.real * r.real + p.imag * r.imag) < 0:
+                        r = -r
+                    d[ll] = s / (p + r)
+                    h = g - d[ll]
+                    for i in range(l1, n):
+                        d[i] -= h
+                    f += h
+                    g = d[m]
+                    if g == 0:
+                        g = b
+                    h = g
+                    s = 0.0 + 0.0j
+                    for i in range(m - 1, ll - 1, -1):
+                        p = g * h
+                        r = p + e[i]
+                        e[i + 1] = s * r
+                        s = e[i] / r
+                        d[i + 1] = h + s * (h + d[i])
+                        g = d[i] - e[i] / g
+                        if g == 0:
+                            g = b
+                        h = g * p / r
+                    e[ll] = s * g
+                    d[ll] = h
+                    if h == 0:
+                        break
+                    if abs(e[ll]) <= abs(c / h):
+                        break
+                    e[ll] = h * e[ll]
+                    if e[ll] == 0:
+                        break
+            d[ll] = d[ll] + f
+        return True
+
+    @njit(cache=True)
+    def weierstrass(dg, e2, re, cx, rw, cw):
+        """|W_i| for the real roots ``re`` and the upper-half roots ``cx`` of det(z - tridiag(dg, e2))."""
+        n = dg.size
+        nr = re.size
+        nc = cx.size
+        sgn = -1.0 if n % 2 == 1 else 1.0  # q(z) = det(z - T) = (-1)^n det(T - z)
+        big = 1e100
+        for i in range(nr):
+            z = re[i]
+            p0 = 1.0
+            p1 = dg[0] - z
+            den = 1.0
+            ex = 0  # the value is (p1 / den) * 1e100**ex
+            k = 0  # next real root to divide by
+            for r in range(1, n):
+                p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
+                p0 = p1
+                p1 = p2
+                if k == i:
+                    k += 1
+                if k < nr:
+                    den *= z - re[k]
+                    k += 1
+                if abs(p1) > big:
+                    p1 /= big
+                    p0 /= big
+                    ex += 1
+                elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
+                    p1 *= big
+                    p0 *= big
+                    ex -= 1
+                if abs(den) > big:
+                    den /= big
+                    ex -= 1
+                elif abs(den) < 1.0 / big:
+                    den *= big
+                    ex += 1
+            while k < nr:
+                if k != i:
+                    den *= z - re[k]
+                k += 1
+            for jc in range(nc):
+                dz = z - cx[jc]
+                den *= dz.real * dz.real + dz.imag * dz.imag
+                if abs(den) > big:
+                    den /= big
+                    ex -= 1
+                elif abs(den) < 1.0 / big:
+                    den *= big
+                    ex += 1
+            w = sgn * p1 / den
+            if ex != 0:
+                w = w * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
+            rw[i] = abs(w)
+        for i in range(nc):
+            z = cx[i]
+            p0 = 1.0 + 0.0j
+            p1 = dg[0] - z
+            ex = 0
+            for r in range(1, n):
+                p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
+                p0 = p1
+                p1 = p2
+                if abs(p1) > big:
+                    p1 /= big
+                    p0 /= big
+                    ex += 1
+                elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
+                    p1 *= big
+                    p0 *= big
+                    ex -= 1
+            den = z - np.conj(z)
+            for k in range(nr):
+                den *= z - re[k]
+                if abs(den) > big:
+                    den /= big
+                    ex -= 1
+                elif abs(den) < 1.0 / big:
+                    den *= big
+                    ex += 1
+            for jc in range(nc):
+                if jc != i:
+                    den *= (z - cx[jc]) * (z - np.conj(cx[jc]))
+                    if abs(den) > big:
+                        den /= big
+                        ex -= 1
+                    elif abs(den) < 1.0 / big:
+                        den *= big
+                        ex += 1
+            w = sgn * p1 / den
+            aw = abs(w)
+            if ex != 0:
+                aw = aw * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
+            cw[i] = aw
+
+    @njit(cache=True)
+    def candidate(f, g, kap):
+        """R^T G R (pentadiagonal, lower band s[i, k] = S[i, i-k]) and J for F = R J R^T; growth of F's LDL^T."""
+        m = f.size
+        d, lm, grow = ldl(f, kap)
+        s = np.zeros((m, 4))
+        sig = np.ones(m)
+        if not np.isfinite(grow):
+            return s, sig, grow
+        r = np.sqrt(np.abs(d))
+        mm = lm * r  # R[i + 1, i]
+        for i in range(m):
+            if d[i] < 0:
+                sig[i] = -1.0
+        for i in range(m):
+            ki = kap[i] if i < m - 1 else 0.0
+            gi1 = g[i + 1] if i < m - 1 else 0.0
+            s[i, 0] = r[i] * r[i] * g[i] + 2.0 * r[i] * mm[i] * ki + mm[i] * mm[i] * gi1
+            if i < m - 1:
+                ki1 = kap[i + 1] if i < m - 2 else 0.0
+                mi1 = mm[i + 1]
+                s[i + 1, 1] = r[i] * r[i + 1] * ki + mm[i] * r[i + 1] * g[i + 1] + mm[i] * mi1 * ki1
+            if i < m - 2:
+                s[i + 2, 2] = mm[i] * r[i + 2] * kap[i + 1]
+        return s, sig, grow
+
+    @njit(cache=True)
+    def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
+        """Steps 1-3: (code, eigenvalues (complex, M), growth, worst hyperbolic condition, dg, e2)."""
+        m = a.size
+        ar = a[::-1].copy()
+        br = b[::-1].copy()
+        kr = kap[::-1].copy()
+        best = np.inf
+        pick = 0
+        for c in range(4):
+            f = a if c == 0 else (ar if c == 1 else (b if c == 2 else br))
+            kk = kap if c % 2 == 0 else kr
+            _, _, grow = ldl(f, kk)
+            if grow < best:
+                best = grow
+                pick = c
+        z = np.zeros(m, dtype=np.complex128)
+        dg = np.zeros(m)
+        e2 = np.zeros(max(m - 1, 0))
+        if not best <= max_growth:
+            return 1, z, best, 0.0, dg, e2
+        if pick == 0:
+            s, sig, grow = candidate(a, b, kap)
+        elif pick == 1:
+            s, sig, grow = candidate(ar, br, kr)
+        elif pick == 2:
+            s, sig, grow = candidate(b, a, kap)
+        else:
+            s, sig, grow = candidate(br, ar, kr)
+        worst = reduce_pencil(s, sig, max_cond)
+        if not worst <= max_cond:
+            return 2, z, grow, worst, dg, e2
+        for i in range(m):
+            dg[i] = sig[i] * s[i, 0]
+        for i in range(m - 1):
+            e2[i] = sig[i] * sig[i + 1] * s[i + 1, 1] * s[i + 1, 1]
+        for i in range(m):
+            z[i] = dg[i]
+        if not tqlrat(z, e2, max_iter):
+            return 3, z, grow, worst, dg, e2
+        return 0, z, grow, worst, dg, e2
+
+    from workers.spectrum_structured import _kernels as _ss_kernels
+
+    det_band = _ss_kernels()[0]
+
+    @njit(cache=True, error_model="numpy")
+    def _norm(v, e):
+        a = abs(v.real) + abs(v.imag)
+        if a > 1e150:
+            return v * 1e-150, e + 150
+        if a < 1e-150 and a > 0:
+            return v * 1e150, e - 150
+        return v, e
+
+    @njit(cache=True, error_model="numpy")
+    def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
+        """Signed Weierstrass corrections of det(z - B A) (B A from its five diagonals ``bands``) at the real
+        roots ``re[ir]`` and the upper-half roots ``cx[ic]`` (their mirrors are roots too), written to ``wr[ir]``,
+        ``wc[ic]``. O(M) per root."""
+        m_total = bands.shape[0]
+        sgn = -1.0 if m_total % 2 == 1 else 1.0
+        w_r = np.zeros((3, 6))
+        w_c = np.zeros((3, 6), dtype=np.complex128)
+        nr = re.size
+        nc = cx.size
+        for ii in range(ir.size):
+            i = ir[ii]
+            x = re[i]
+            m, e = det_band(bands, x, w_r)
+            m = m * sgn
+            for j in range(nr):
+                if j != i:
+                    m = m / (x - re[j])
+                    m, e = _norm(m, e)
+            for j in range(nc):
+                d = x - cx[j]
+                m = m / (d.real * d.real + d.imag * d.imag)
+                m, e = _norm(m, e)
+            wv = m * 10.0 ** e if e > -300 else 0.0
+            if e > 300 or not np.isfinite(wv):
+                wv = 1e300
+            wr[i] = wv
+        for ii in range(ic.size):
+            i = ic[ii]
+            z = cx[i]
+            m, e = det_band(bands, z, w_c)
+            m = m * sgn
+            for j in range(nr):
+                m = m / (z - re[j])
+                m, e = _norm(m, e)
+            for j in range(nc):
+                if j != i:
+                    m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
+                    m, e = _norm(m, e)
+            m = m / (z - np.conj(z))
+            m, e = _norm(m, e)
+            wv = m * 10.0 ** e if e > -300 else 0.0j
+            if e > 300 or not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
+                wv = 1e300 + 0j
+            wc[i] = wv
+
+    _KERNEL = (sigma_kernel, weierstrass, weierstrass_ba)
+    return _KERNEL
+
+
+def _lambda_bound(z: np.ndarray, r: np.ndarray, gamma: float) -> np.ndarray:
+    """Upper bound of Re lambda = -Gamma + |Re sqrt(Gamma^2 - sigma)| over the disk |sigma - z| <= r.
+
+    With w = Gamma^2 - z and w' in the disk: ||Re sqrt w| - |Re sqrt w'|| <= |sqrt w -+ sqrt w'| (a sign chosen
+    to make the sum |sqrt w +- sqrt w'| >= sqrt|w|), so the change is at most min(r / sqrt|w|,
+    sqrt|w| + sqrt(|w| + r)).
+    """
+    w = gamma * gamma - z
+    aw = np.abs(w)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.minimum(np.where(aw > 0, r / np.sqrt(aw), np.inf), np.sqrt(aw) + np.sqrt(aw + r))
+    return -gamma + np.abs(np.sqrt(w.astype(complex)).real) + d
+
+
+def _bounds(re, cx, rr, rc, gamma):
+    """Upper bounds of Re lambda per root disk; a real root whose disk meets no other disk holds exactly one
+    eigenvalue, which is real (the spectrum is conjugate-symmetric): its bound is on the interval only."""
+    ub_c = _lambda_bound(cx, rc, gamma)
+    ub_r = _lambda_bound(re.astype(complex), rr, gamma)
+    iso = np.ones(re.size, dtype=bool)
+    if re.size > 1:
+        gap = np.diff(re) > rr[:-1] + rr[1:]
+        iso[:-1] &= gap
+        iso[1:] &= gap
+    if cx.size:
+        near = cx.imag <= rc  # complex disks reaching the real axis: the real disks they meet are not isolated
+        for j in np.flatnonzero(near):
+            iso &= np.abs(re - cx[j].real) > rr + rc[j]
+    w = gamma * gamma - (re - rr)  # the smallest sigma of the interval gives the largest Re lambda
+    ub_r = np.where(iso, -gamma + np.sqrt(np.maximum(w, 0.0)), ub_r)
+    return ub_r, ub_c, iso
+
+
+def _pair(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split QL eigenvalues into real roots and upper-half roots of a conjugate-symmetric set of the same size.
+
+    |Im z| <= PAIR_TOL * scale: real. The others are matched greedily, each upper one with the nearest mirror
+    of a lower one; a value left without a partner becomes a real root (its real part). The types are only
+    starting values: the certificate decides.
+    """
+    scale = max(1.0, float(np.abs(z).max()))
+    real = np.abs(z.imag) <= PAIR_TOL * scale
+    up = z[~real & (z.imag > 0)]
+    down = np.conj(z[~real & (z.imag < 0)])
+    reals = [z.real[real]]
+    pairs = []
+    if up.size and down.size:
+        dist = np.abs(up[:, None] - down[None, :])
+        used_u = np.zeros(up.size, dtype=bool)
+        used_d = np.zeros(down.size, dtype=bool)
+        for flat in np.argsort(dist, axis=None):
+            iu, idn = divmod(int(flat), down.size)
+            if used_u[iu] or used_d[idn]:
+                continue
+            if dist[iu, idn] > 1e-4 * scale:
+                break
+            used_u[iu] = used_d[idn] = True
+            pairs.append(0.5 * (up[iu] + down[idn]))
+        reals += [up.real[~used_u], down.real[~used_d]]
+    else:
+        reals += [up.real, down.real]
+    re = np.sort(np.concatenate(reals))
+    cx = np.asarray(pairs, dtype=complex)
+    return re, cx[np.argsort(cx.real)] if cx.size else cx
+
+
+def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, bands: np.ndarray, gamma: float,
+                    tol: float = LAMBDA_TOL, exact_zero: bool = False):
+    """All eigenvalues of B A with max Re lambda certified to ``tol`` (lambda = -Gamma + sqrt(Gamma^2 - sigma)).
+
+    Steps 1-3 of the module docstring give approximations with their types; then the Weierstrass corrections
+    W_i of det(z - B A) itself (``bands``: its five diagonals) give inclusion disks |z - z_i| <= M |W_i| that
+    hold every eigenvalue of B A. Roots whose disk could lift max Re lambda by more than ``tol`` (or make the
+    leading eigenvalue's type uncertain) are polished by Weierstrass steps z_i <- z_i - W_i (the other roots'
+    corrections are updated exactly in O(M) per moved root), at most ``MAX_POLISH`` rounds. Returns
+    ``(sigma, info)``; ``sigma`` is None when the point is not certified (``info["reason"]`` says why): the
+    caller computes it densely. ``exact_zero``: 0 is known to be an eigenvalue (A phi = 0, the phase mode):
+    the real root whose disk holds 0 and no other disk is set to 0 exactly (round-off would otherwise leave
+    Re lambda = sqrt(|sigma|) ~ 1e-7 uncertain in the conservative case).
+    """
+    STATS["points"] += 1
+    sigma_kernel, _, weierstrass_ba = _kernel()
+    m = a_diag.size
+    code, z, grow, worst, _, _ = sigma_kernel(np.ascontiguousarray(a_diag, dtype=float),
+                                              np.ascontiguousarray(b_diag, dtype=float),
+                                              np.ascontiguousarray(kappa, dtype=float),
+                                              MAX_GROWTH, MAX_HYPERBOLIC_COND, MAX_QL_ITER)
+    info = {"growth": float(grow), "hyperbolic_cond": float(worst), "polished": 0, "rounds": 0}
+    if code != OK:
+        info["reason"] = FAIL_REASONS[code]
+        return None, info
+    re, cx = _pair(z)
+    wr = np.zeros(re.size)
+    wc = np.zeros(cx.size, dtype=complex)
+    weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
+    for rnd in range(MAX_POLISH + 1):
+        rr = m * np.abs(wr)
+        rc = m * np.abs(wc)
+        if not (np.all(np.isfinite(rr)) and np.all(np.isfinite(rc))):
+            info["reason"] = "radius"
+            return None, info
+        ub_r, ub_c, iso = _bounds(re, cx, rr, rc, gamma)
+        if exact_zero and re.size:
+            k0 = int(np.argmin(np.abs(re)))
+            if iso[k0] and abs(re[k0]) <= rr[k0]:
+                re[k0] = 0.0
+                ub_r[k0] = 0.0
+        lam_r = -gamma + np.sqrt(np.maximum(gamma * gamma - re, 0.0))
+        lam_c = -gamma + np.abs(np.sqrt(gamma * gamma - cx).real)
+        top = max(lam_r.max(initial=-np.inf), lam_c.max(initial=-np.inf))
+        bad_r = ub_r > top + tol
+        bad_c = ub_c > top + tol
+        # the leading eigenvalue's type: its disk must hold exactly one eigenvalue of that type
+        lead_c = lam_c.max(initial=-np.inf) >= lam_r.max(initial=-np.inf)
+        if lead_c and cx.size:
+            k = int(np.argmax(lam_c))
+            dist_r = np.abs(re - cx[k]) if re.size else np.zeros(0)
+            alone = cx[k].imag > rc[k] and np.all(dist_r > rr + rc[k])
+            others = np.abs(cx - cx[k]) > rc + rc[k]
+            others[k] = True
+            alone = alone and bool(np.all(others)) and bool(np.all(np.abs(cx - np.conj(cx[k])) > rc + rc[k]))
+            if not alone:
+                bad_c[k] = True
+        elif re.size:
+            k = int(np.argmax(lam_r))
+            if not iso[k]:
+                bad_r[k] = True
+        if not bad_r.any() and not bad_c.any():
+            info["rounds"] = rnd
+            return np.concatenate([re, cx, np.conj(cx)]), info
+        if rnd == MAX_POLISH:
+            break
+        ir = np.flatnonzero(bad_r)
+        ic = np.flatnonzero(bad_c)
+        info["polished"] += ir.size + ic.size
+        if ir.size + ic.size > MAX_POLISHED:  # a full Jacobi step is cheaper than the updates
+            re = re - wr
+            cx = cx - wc
+            if np.any(cx.imag <= 0):
+                info["reason"] = "pairing"
+                return None, info
+            weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
+            continue
+        for i in ir:
+            old = re[i]
+            new = old - wr[i]
+            f = (re - old) / (re - new)
+            f[i] = 1.0
+            wr *= f
+            wc *= (cx - old) / (cx - new)
+            re[i] = new
+        for i in ic:
+            old = cx[i]
+            new = old - wc[i]
+            if new.imag <= 0:
+                info["reason"] = "pairing"
+                return None, info
+            wr *= np.abs(re - old) ** 2 / np.abs(re - new) ** 2
+            f = (cx - old) * (cx - np.conj(old)) / ((cx - new) * (cx - np.conj(new)))
+            f[i] = 1.0
+            wc *= f
+            cx[i] = new
+        weierstrass_ba(bands, re, cx, ir, ic, wr, wc)
+    info["reason"] = "radius"
+    return None, info
+
+
+def _fail(info: dict) -> None:
+    STATS["fallback"] += 1
+    STATS[info["reason"]] = STATS.get(info["reason"], 0) + 1
+
+
+def _traces(bands: np.ndarray) -> tuple[float, float]:
+    """trace(B A) and trace((B A)^2) from the five diagonals (``workers.spectrum_structured.ba_bands``)."""
+    t1 = float(bands[:, 2].sum())
+    # trace(X^2) = sum_ij X_ij X_ji: the diagonal, and the pairs (r, r+1), (r, r+2)
+    t2 = float((bands[:, 2] ** 2).sum() + 2 * (bands[:-1, 3] * bands[1:, 1]).sum()
+               + 2 * (bands[:-2, 4] * bands[2:, 0]).sum())
+    return t1, t2
+
+
+def tridiagonal_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, bands: np.ndarray):
+    """All eigenvalues of B A, A = K + diag(a_diag), B = K + diag(b_diag), K with off-diagonal ``kappa``.
+
+    ``bands``: the five diagonals of B A (for the trace identities). Returns ``(sigma, radius, code, info)``:
+    ``sigma`` the M eigenvalues (reals, then the upper-half ones, then their conjugates), ``radius`` the
+    Weierstrass inclusion radii M |W_i| in the same order, ``code`` 0 or a key of :data:`FAIL_REASONS`
+    (then ``sigma`` is None), ``info`` a dict (growth, worst hyperbolic condition, trace residuals).
+    """
+    sigma_kernel, weierstrass, _ = _kernel()
+    m = a_diag.size
+    code, z, grow, worst, dg, e2 = sigma_kernel(np.ascontiguousarray(a_diag, dtype=float),
+                                                np.ascontiguousarray(b_diag, dtype=float),
+                                                np.ascontiguousarray(kappa, dtype=float),
+                                                MAX_GROWTH, MAX_HYPERBOLIC_COND, MAX_QL_ITER)
+    info = {"growth": float(grow), "hyperbolic_cond": float(worst)}
+    if code != OK:
+        return None, None, code, info
+    scale = max(1.0, float(np.abs(z).max()))
+    # pair into reals and conjugate pairs
+    tiny = 1e-10 * scale
+    real = np.abs(z.imag) <= tiny
+    re = np.sort(z.real[real])
+    up = z[~real & (z.imag > 0)]
+    down = z[~real & (z.imag < 0)]
+    if up.size != down.size:
+        return None, None, FAIL_PAIRING, info
+    up = up[np.argsort(up.real)]
+    down = down[np.argsort(down.real)]
+    if up.size and np.max(np.abs(up - np.conj(down))) > 1e-6 * scale:
+        return None, None, FAIL_PAIRING, info
+    up = 0.5 * (up + np.conj(down))
+    sigma = np.concatenate([re, up, np.conj(up)])
+    t1, t2 = _traces(bands)
+    r1 = abs(float(sigma.real.sum()) - t1)
+    r2 = abs(float((sigma * sigma).real.sum()) - t2)
+    info.update(trace=r1, trace2=r2)
+    if r1 > TRACE_RTOL * m * scale or r2 > TRACE_RTOL * m * scale * scale:
+        return None, None, FAIL_TRACE, info
+    rw = np.empty(re.size)
+    cw = np.empty(up.size)
+    weierstrass(dg, e2, re, up, rw, cw)
+    radius = m * np.concatenate([rw, cw, cw])
+    return sigma, radius, OK, info
