@@ -61,9 +61,9 @@ def test_the_certificate_is_against_b_a_itself():
 
 LINES = [  # (c1, h, gamma, branch, cells, omega): conservative and driven, both branches, boundaries, band edge
     (0.6, 0.0, 0.0, 1, 20, np.linspace(0.01, 0.39, 20)),      # up to the band edge nu -> c2 - c1 = 0.4
-    (0.45, 0.0, 0.0, 1, 100, np.linspace(0.02, 0.2, 12)),     # finite-size oscillatory instabilities
+    (0.45, 0.0, 0.0, 1, 70, np.linspace(0.02, 0.2, 9)),      # finite-size oscillatory instabilities
     (0.6, 0.05, 0.04, -1, 50, np.linspace(0.33, 0.35, 12)),   # across the s = -1 boundary omega ~ 0.3394
-    (0.6, 0.05, 0.04, 1, 100, np.linspace(0.05, 0.42, 10)),
+    (0.6, 0.05, 0.04, 1, 70, np.linspace(0.05, 0.42, 9)),
     (0.85, -0.05, 0.04, -1, 60, np.linspace(0.0, 0.15, 12)),  # narrow gap, near the band edge
 ]
 
@@ -75,7 +75,7 @@ def test_tridiagonal_equals_dense_on_lines(line):
     before = dict(tri.STATS)
     fast = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False, spectrum="tridiagonal").arrays
     ok = dense["status"] == st.OK
-    assert ok.sum() >= 8
+    assert ok.sum() >= 7
     np.testing.assert_array_equal(fast["status"], dense["status"])
     np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
     assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)

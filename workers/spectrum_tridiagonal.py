@@ -42,6 +42,7 @@ same test against the tridiagonal's own characteristic polynomial) is kept as a 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 __all__ = ["certified_sigma", "tridiagonal_sigma", "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND", "STATS",
            "FAIL_REASONS"]
@@ -66,435 +67,499 @@ FAIL_REASONS = {FAIL_GROWTH: "growth", FAIL_HYPERBOLIC: "hyperbolic", FAIL_QL: "
 STATS = {"points": 0, "fallback": 0, "growth": 0, "hyperbolic": 0, "ql": 0, "pairing": 0, "trace": 0,
          "radius": 0}
 
-_KERNEL = None
+# the O(M) determinant of workers.spectrum_structured, at module level here so that numba's disk cache
+# holds it (closures are compiled again in every process)
+@njit(cache=True, error_model="numpy")
+def _renorm(m, e):
+    a = abs(m.real) + abs(m.imag)
+    if a > 1e150:
+        return m * 1e-150, e + 150
+    if a < 1e-150 and a > 0:
+        return m * 1e150, e - 150
+    return m, e
+
+@njit(cache=True, error_model="numpy")
+def det_band(bands, z, w):
+    """det(BA - z I) = m * 10^e by a banded LU with partial pivoting (lower 2, upper 2 -> 4).
+
+    ``w`` is a (3, 6) work array of z's dtype: the active rows, columns k..k+5.
+    """
+    n = bands.shape[0]
+    w[:] = 0
+    nact = min(3, n)
+    for i in range(nact):
+        # row i, columns 0..4 relative to k = 0: entry at column c is bands[i, c - i + 2]
+        for c in range(5):
+            off = c - i
+            if -2 <= off <= 2 and c < n:
+                w[i, c] = bands[i, off + 2]
+        w[i, i] -= z
+    m = 1.0 + 0.0 * z
+    e = 0
+    for k in range(n):
+        # pivot among the active rows by |column k|
+        p = 0
+        best = abs(w[0, 0])
+        for i in range(1, nact):
+            v = abs(w[i, 0])
+            if v > best:
+                best = v
+                p = i
+        if p != 0:
+            for c in range(6):
+                t = w[0, c]
+                w[0, c] = w[p, c]
+                w[p, c] = t
+            m = -m
+        piv = w[0, 0]
+        if piv == 0:
+            return 0.0 * m, 0
+        m = m * piv
+        m, e = _renorm(m, e)
+        inv = 1.0 / piv
+        for i in range(1, nact):
+            f = w[i, 0] * inv
+            if f != 0:
+                for c in range(1, 5):
+                    w[i, c] -= f * w[0, c]
+        # shift: rows 1.. become 0.., columns left by one; load row k + 3
+        for i in range(1, nact):
+            for c in range(5):
+                w[i - 1, c] = w[i, c + 1]
+            w[i - 1, 5] = 0
+        nact -= 1
+        r = k + 3
+        if r < n:
+            for c in range(6):
+                w[nact, c] = 0
+            # relative to the new k' = k + 1: row r's column r - 2 sits at index 0
+            for c in range(5):
+                col = r - 2 + c
+                if col < n:
+                    w[nact, c] = bands[r, c]
+            w[nact, 2] -= z
+            nact += 1
+    return m, e
 
 
-def _kernel():
-    """Compile (once, cached on disk) the numba kernel."""
-    global _KERNEL
-    if _KERNEL is not None:
-        return _KERNEL
-    from numba import njit
+@njit(cache=True)
+def ldl(f, kap):
+    """LDL^T of the symmetric tridiagonal (diag f, off kap): pivots d, multipliers l, element growth."""
+    m = f.size
+    d = np.empty(m)
+    lm = np.zeros(m)
+    d[0] = f[0]
+    big = 0.0
+    for i in range(m):
+        big = max(big, abs(f[i]))
+    for i in range(m - 1):
+        big = max(big, abs(kap[i]))
+    grow = abs(d[0])
+    for i in range(m - 1):
+        if d[i] == 0.0:
+            return d, lm, np.inf
+        lm[i] = kap[i] / d[i]
+        d[i + 1] = f[i + 1] - lm[i] * kap[i]
+        g = abs(d[i + 1]) + lm[i] * lm[i] * abs(d[i])
+        if g > grow:
+            grow = g
+    return d, lm, grow / max(big, 1e-300)
 
-    @njit(cache=True)
-    def ldl(f, kap):
-        """LDL^T of the symmetric tridiagonal (diag f, off kap): pivots d, multipliers l, element growth."""
-        m = f.size
-        d = np.empty(m)
-        lm = np.zeros(m)
-        d[0] = f[0]
-        big = 0.0
-        for i in range(m):
-            big = max(big, abs(f[i]))
-        for i in range(m - 1):
-            big = max(big, abs(kap[i]))
-        grow = abs(d[0])
-        for i in range(m - 1):
-            if d[i] == 0.0:
-                return d, lm, np.inf
-            lm[i] = kap[i] / d[i]
-            d[i + 1] = f[i + 1] - lm[i] * kap[i]
-            g = abs(d[i + 1]) + lm[i] * lm[i] * abs(d[i])
-            if g > grow:
-                grow = g
-        return d, lm, grow / max(big, 1e-300)
+@njit(cache=True)
+def rotate(s, p, g11, g12, g21, g22):
+    """S <- G^T S G in the plane (p, p + 1); ``s`` is the lower band, s[i, k] = S[i, i - k], k = 0..3."""
+    m = s.shape[0]
+    q = p + 1
+    # the 2 x 2 block
+    a = s[p, 0]
+    b = s[q, 1]
+    c = s[q, 0]
+    # G^T [[a, b], [b, c]] G
+    t11 = g11 * a + g21 * b
+    t12 = g11 * b + g21 * c
+    t21 = g12 * a + g22 * b
+    t22 = g12 * b + g22 * c
+    s[p, 0] = t11 * g11 + t12 * g21
+    s[q, 1] = t11 * g12 + t12 * g22
+    s[q, 0] = t21 * g12 + t22 * g22
+    # columns p, q in the rows above (S[p, i], S[q, i], i < p) ...
+    for i in range(max(0, p - 3), p):
+        x = s[p, p - i]
+        y = s[q, q - i] if q - i <= 3 else 0.0
+        s[p, p - i] = g11 * x + g21 * y
+        if q - i <= 3:
+            s[q, q - i] = g12 * x + g22 * y
+    # ... and in the rows below (S[i, p], S[i, q], i > q)
+    for i in range(q + 1, min(m, p + 4)):
+        x = s[i, i - p]
+        y = s[i, i - q]
+        s[i, i - p] = g11 * x + g21 * y
+        s[i, i - q] = g12 * x + g22 * y
 
-    @njit(cache=True)
-    def rotate(s, p, g11, g12, g21, g22):
-        """S <- G^T S G in the plane (p, p + 1); ``s`` is the lower band, s[i, k] = S[i, i - k], k = 0..3."""
-        m = s.shape[0]
-        q = p + 1
-        # the 2 x 2 block
-        a = s[p, 0]
-        b = s[q, 1]
-        c = s[q, 0]
-        # G^T [[a, b], [b, c]] G
-        t11 = g11 * a + g21 * b
-        t12 = g11 * b + g21 * c
-        t21 = g12 * a + g22 * b
-        t22 = g12 * b + g22 * c
-        s[p, 0] = t11 * g11 + t12 * g21
-        s[q, 1] = t11 * g12 + t12 * g22
-        s[q, 0] = t21 * g12 + t22 * g22
-        # columns p, q in the rows above (S[p, i], S[q, i], i < p) ...
-        for i in range(max(0, p - 3), p):
-            x = s[p, p - i]
-            y = s[q, q - i] if q - i <= 3 else 0.0
-            s[p, p - i] = g11 * x + g21 * y
-            if q - i <= 3:
-                s[q, q - i] = g12 * x + g22 * y
-        # ... and in the rows below (S[i, p], S[i, q], i > q)
-        for i in range(q + 1, min(m, p + 4)):
-            x = s[i, i - p]
-            y = s[i, i - q]
-            s[i, i - p] = g11 * x + g21 * y
-            s[i, i - q] = g12 * x + g22 * y
+@njit(cache=True)
+def zero(s, sig, p, col):
+    """Zero S[p + 1, col] against S[p, col] by a J-orthogonal rotation in the plane (p, p + 1).
 
-    @njit(cache=True)
-    def zero(s, sig, p, col):
-        """Zero S[p + 1, col] against S[p, col] by a J-orthogonal rotation in the plane (p, p + 1).
-
-        Returns the condition number of the rotation (1 for a Givens rotation), inf on breakdown.
-        """
-        q = p + 1
-        x = s[p, p - col]
-        y = s[q, q - col]
-        if y == 0.0:
-            return 1.0
-        if sig[p] == sig[q]:
-            r = np.hypot(x, y)
-            c = x / r
-            sn = y / r
-            rotate(s, p, c, -sn, sn, c)
-            s[p, p - col] = r
-            s[q, q - col] = 0.0
-            return 1.0
-        ax = abs(x)
-        ay = abs(y)
-        if ax == ay:
-            return np.inf
-        if ax > ay:
-            t = -y / x
-            ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
-            sh = t * ch
-            rotate(s, p, ch, sh, sh, ch)
-            s[p, p - col] = ch * x + sh * y
-        else:
-            t = -x / y
-            ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
-            sh = t * ch
-            rotate(s, p, sh, ch, ch, sh)
-            s[p, p - col] = sh * x + ch * y
-            tmp = sig[p]
-            sig[p] = sig[q]
-            sig[q] = tmp
+    Returns the condition number of the rotation (1 for a Givens rotation), inf on breakdown.
+    """
+    q = p + 1
+    x = s[p, p - col]
+    y = s[q, q - col]
+    if y == 0.0:
+        return 1.0
+    if sig[p] == sig[q]:
+        r = np.hypot(x, y)
+        c = x / r
+        sn = y / r
+        rotate(s, p, c, -sn, sn, c)
+        s[p, p - col] = r
         s[q, q - col] = 0.0
-        at = abs(t)
-        return (1.0 + at) / (1.0 - at)
+        return 1.0
+    ax = abs(x)
+    ay = abs(y)
+    if ax == ay:
+        return np.inf
+    if ax > ay:
+        t = -y / x
+        ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
+        sh = t * ch
+        rotate(s, p, ch, sh, sh, ch)
+        s[p, p - col] = ch * x + sh * y
+    else:
+        t = -x / y
+        ch = 1.0 / np.sqrt((1.0 - t) * (1.0 + t))
+        sh = t * ch
+        rotate(s, p, sh, ch, ch, sh)
+        s[p, p - col] = sh * x + ch * y
+        tmp = sig[p]
+        sig[p] = sig[q]
+        sig[q] = tmp
+    s[q, q - col] = 0.0
+    at = abs(t)
+    return (1.0 + at) / (1.0 - at)
 
-    @njit(cache=True)
-    def reduce_pencil(s, sig, max_cond):
-        """(S, J) pentadiagonal-diagonal -> (T, J~) tridiagonal-diagonal by bulge chasing, in place."""
-        m = s.shape[0]
-        worst = 1.0
-        for k in range(m - 2):
-            # zero S[k + 2, k] in the plane (k + 1, k + 2), then chase the bulge S[c + 3, c] down
-            if s[k + 2, 2] == 0.0:
-                continue
-            kc = zero(s, sig, k + 1, k)
+@njit(cache=True)
+def reduce_pencil(s, sig, max_cond):
+    """(S, J) pentadiagonal-diagonal -> (T, J~) tridiagonal-diagonal by bulge chasing, in place."""
+    m = s.shape[0]
+    worst = 1.0
+    for k in range(m - 2):
+        # zero S[k + 2, k] in the plane (k + 1, k + 2), then chase the bulge S[c + 3, c] down
+        if s[k + 2, 2] == 0.0:
+            continue
+        kc = zero(s, sig, k + 1, k)
+        if kc > worst:
+            worst = kc
+            if worst > max_cond:
+                return worst
+        c = k + 1
+        while c + 3 < m:
+            if s[c + 3, 3] == 0.0:
+                break
+            kc = zero(s, sig, c + 2, c)
             if kc > worst:
                 worst = kc
                 if worst > max_cond:
                     return worst
-            c = k + 1
-            while c + 3 < m:
-                if s[c + 3, 3] == 0.0:
-                    break
-                kc = zero(s, sig, c + 2, c)
-                if kc > worst:
-                    worst = kc
-                    if worst > max_cond:
-                        return worst
-                c += 2
-        return worst
+            c += 2
+    return worst
 
-    @njit(cache=True)
-    def tqlrat(d, e2, max_iter):
-        """Eigenvalues of the tridiagonal with diagonal d and squared off-diagonals e2 (e2[i] couples i, i+1),
-        complex arithmetic, EISPACK TQLRAT. In place on d; returns False if an eigenvalue did not converge."""
-        n = d.size
-        e = np.empty(n, dtype=np.complex128)
-        for i in range(n - 1):
-            e[i] = e2[i]
-        e[n - 1] = 0.0
-        f = 0.0 + 0.0j
-        t = 0.0
-        machep = QL_DEFLATE
-        b = 0.0
-        c = 0.0
-        for ll in range(n):
-            j = 0
-            h = abs(d[ll]) + np.sqrt(abs(e[ll]))
-            if t < h:
-                t = h
-                b = t * machep
-                c = b * b
-            m = ll
-            while m < n - 1:
-                if abs(e[m]) <= c:
-                    break
-                m += 1
-            if m != ll:
-                while True:
-                    if j == max_iter:
-                        return False
-                    j += 1
-                    l1 = ll + 1
-                    s = np.sqrt(e[ll])
-                    g = d[ll]
-                    p = (d[l1] - g) / (2.0 * s)
-                    r = np.sqrt(p * p + 1.0)
-                    # the sign of r that makes |p + r| the larger
-                    if (p.real * r.real + p.imag * r.imag) < 0:
-                        r = -r
-                    d[ll] = s / (p + r)
-                    h = g - d[ll]
-                    for i in range(l1, n):
-                        d[i] -= h
-                    f += h
-                    g = d[m]
+@njit(cache=True)
+def tqlrat(d, e2, max_iter):
+    """Eigenvalues of the tridiagonal with diagonal d and squared off-diagonals e2 (e2[i] couples i, i+1),
+    complex arithmetic, EISPACK TQLRAT. In place on d; returns False if an eigenvalue did not converge."""
+    n = d.size
+    e = np.empty(n, dtype=np.complex128)
+    for i in range(n - 1):
+        e[i] = e2[i]
+    e[n - 1] = 0.0
+    f = 0.0 + 0.0j
+    t = 0.0
+    machep = QL_DEFLATE
+    b = 0.0
+    c = 0.0
+    for ll in range(n):
+        j = 0
+        h = abs(d[ll]) + np.sqrt(abs(e[ll]))
+        if t < h:
+            t = h
+            b = t * machep
+            c = b * b
+        m = ll
+        while m < n - 1:
+            if abs(e[m]) <= c:
+                break
+            m += 1
+        if m != ll:
+            while True:
+                if j == max_iter:
+                    return False
+                j += 1
+                l1 = ll + 1
+                s = np.sqrt(e[ll])
+                g = d[ll]
+                p = (d[l1] - g) / (2.0 * s)
+                r = np.sqrt(p * p + 1.0)
+                # the sign of r that makes |p + r| the larger
+                if (p.real * r.real + p.imag * r.imag) < 0:
+                    r = -r
+                d[ll] = s / (p + r)
+                h = g - d[ll]
+                for i in range(l1, n):
+                    d[i] -= h
+                f += h
+                g = d[m]
+                if g == 0:
+                    g = b
+                h = g
+                s = 0.0 + 0.0j
+                for i in range(m - 1, ll - 1, -1):
+                    p = g * h
+                    r = p + e[i]
+                    e[i + 1] = s * r
+                    s = e[i] / r
+                    d[i + 1] = h + s * (h + d[i])
+                    g = d[i] - e[i] / g
                     if g == 0:
                         g = b
-                    h = g
-                    s = 0.0 + 0.0j
-                    for i in range(m - 1, ll - 1, -1):
-                        p = g * h
-                        r = p + e[i]
-                        e[i + 1] = s * r
-                        s = e[i] / r
-                        d[i + 1] = h + s * (h + d[i])
-                        g = d[i] - e[i] / g
-                        if g == 0:
-                            g = b
-                        h = g * p / r
-                    e[ll] = s * g
-                    d[ll] = h
-                    if h == 0:
-                        break
-                    if abs(e[ll]) <= abs(c / h):
-                        break
-                    e[ll] = h * e[ll]
-                    if e[ll] == 0:
-                        break
-            d[ll] = d[ll] + f
-        return True
+                    h = g * p / r
+                e[ll] = s * g
+                d[ll] = h
+                if h == 0:
+                    break
+                if abs(e[ll]) <= abs(c / h):
+                    break
+                e[ll] = h * e[ll]
+                if e[ll] == 0:
+                    break
+        d[ll] = d[ll] + f
+    return True
 
-    @njit(cache=True)
-    def weierstrass(dg, e2, re, cx, rw, cw):
-        """|W_i| for the real roots ``re`` and the upper-half roots ``cx`` of det(z - tridiag(dg, e2))."""
-        n = dg.size
-        nr = re.size
-        nc = cx.size
-        sgn = -1.0 if n % 2 == 1 else 1.0  # q(z) = det(z - T) = (-1)^n det(T - z)
-        big = 1e100
-        for i in range(nr):
-            z = re[i]
-            p0 = 1.0
-            p1 = dg[0] - z
-            den = 1.0
-            ex = 0  # the value is (p1 / den) * 1e100**ex
-            k = 0  # next real root to divide by
-            for r in range(1, n):
-                p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
-                p0 = p1
-                p1 = p2
-                if k == i:
-                    k += 1
-                if k < nr:
-                    den *= z - re[k]
-                    k += 1
-                if abs(p1) > big:
-                    p1 /= big
-                    p0 /= big
-                    ex += 1
-                elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
-                    p1 *= big
-                    p0 *= big
-                    ex -= 1
-                if abs(den) > big:
-                    den /= big
-                    ex -= 1
-                elif abs(den) < 1.0 / big:
-                    den *= big
-                    ex += 1
-            while k < nr:
-                if k != i:
-                    den *= z - re[k]
+@njit(cache=True)
+def weierstrass(dg, e2, re, cx, rw, cw):
+    """|W_i| for the real roots ``re`` and the upper-half roots ``cx`` of det(z - tridiag(dg, e2))."""
+    n = dg.size
+    nr = re.size
+    nc = cx.size
+    sgn = -1.0 if n % 2 == 1 else 1.0  # q(z) = det(z - T) = (-1)^n det(T - z)
+    big = 1e100
+    for i in range(nr):
+        z = re[i]
+        p0 = 1.0
+        p1 = dg[0] - z
+        den = 1.0
+        ex = 0  # the value is (p1 / den) * 1e100**ex
+        k = 0  # next real root to divide by
+        for r in range(1, n):
+            p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
+            p0 = p1
+            p1 = p2
+            if k == i:
                 k += 1
-            for jc in range(nc):
-                dz = z - cx[jc]
-                den *= dz.real * dz.real + dz.imag * dz.imag
-                if abs(den) > big:
-                    den /= big
-                    ex -= 1
-                elif abs(den) < 1.0 / big:
-                    den *= big
-                    ex += 1
-            w = sgn * p1 / den
-            if ex != 0:
-                w = w * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
-            rw[i] = abs(w)
-        for i in range(nc):
-            z = cx[i]
-            p0 = 1.0 + 0.0j
-            p1 = dg[0] - z
-            ex = 0
-            for r in range(1, n):
-                p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
-                p0 = p1
-                p1 = p2
-                if abs(p1) > big:
-                    p1 /= big
-                    p0 /= big
-                    ex += 1
-                elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
-                    p1 *= big
-                    p0 *= big
-                    ex -= 1
-            den = z - np.conj(z)
-            for k in range(nr):
+            if k < nr:
                 den *= z - re[k]
+                k += 1
+            if abs(p1) > big:
+                p1 /= big
+                p0 /= big
+                ex += 1
+            elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
+                p1 *= big
+                p0 *= big
+                ex -= 1
+            if abs(den) > big:
+                den /= big
+                ex -= 1
+            elif abs(den) < 1.0 / big:
+                den *= big
+                ex += 1
+        while k < nr:
+            if k != i:
+                den *= z - re[k]
+            k += 1
+        for jc in range(nc):
+            dz = z - cx[jc]
+            den *= dz.real * dz.real + dz.imag * dz.imag
+            if abs(den) > big:
+                den /= big
+                ex -= 1
+            elif abs(den) < 1.0 / big:
+                den *= big
+                ex += 1
+        w = sgn * p1 / den
+        if ex != 0:
+            w = w * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
+        rw[i] = abs(w)
+    for i in range(nc):
+        z = cx[i]
+        p0 = 1.0 + 0.0j
+        p1 = dg[0] - z
+        ex = 0
+        for r in range(1, n):
+            p2 = (dg[r] - z) * p1 - e2[r - 1] * p0
+            p0 = p1
+            p1 = p2
+            if abs(p1) > big:
+                p1 /= big
+                p0 /= big
+                ex += 1
+            elif abs(p1) < 1.0 / big and abs(p0) < 1.0 / big:
+                p1 *= big
+                p0 *= big
+                ex -= 1
+        den = z - np.conj(z)
+        for k in range(nr):
+            den *= z - re[k]
+            if abs(den) > big:
+                den /= big
+                ex -= 1
+            elif abs(den) < 1.0 / big:
+                den *= big
+                ex += 1
+        for jc in range(nc):
+            if jc != i:
+                den *= (z - cx[jc]) * (z - np.conj(cx[jc]))
                 if abs(den) > big:
                     den /= big
                     ex -= 1
                 elif abs(den) < 1.0 / big:
                     den *= big
                     ex += 1
-            for jc in range(nc):
-                if jc != i:
-                    den *= (z - cx[jc]) * (z - np.conj(cx[jc]))
-                    if abs(den) > big:
-                        den /= big
-                        ex -= 1
-                    elif abs(den) < 1.0 / big:
-                        den *= big
-                        ex += 1
-            w = sgn * p1 / den
-            aw = abs(w)
-            if ex != 0:
-                aw = aw * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
-            cw[i] = aw
+        w = sgn * p1 / den
+        aw = abs(w)
+        if ex != 0:
+            aw = aw * 1e100**ex if ex < 3 and ex > -3 else (np.inf if ex > 0 else 0.0)
+        cw[i] = aw
 
-    @njit(cache=True)
-    def candidate(f, g, kap):
-        """R^T G R (pentadiagonal, lower band s[i, k] = S[i, i-k]) and J for F = R J R^T; growth of F's LDL^T."""
-        m = f.size
-        d, lm, grow = ldl(f, kap)
-        s = np.zeros((m, 4))
-        sig = np.ones(m)
-        if not np.isfinite(grow):
-            return s, sig, grow
-        r = np.sqrt(np.abs(d))
-        mm = lm * r  # R[i + 1, i]
-        for i in range(m):
-            if d[i] < 0:
-                sig[i] = -1.0
-        for i in range(m):
-            ki = kap[i] if i < m - 1 else 0.0
-            gi1 = g[i + 1] if i < m - 1 else 0.0
-            s[i, 0] = r[i] * r[i] * g[i] + 2.0 * r[i] * mm[i] * ki + mm[i] * mm[i] * gi1
-            if i < m - 1:
-                ki1 = kap[i + 1] if i < m - 2 else 0.0
-                mi1 = mm[i + 1]
-                s[i + 1, 1] = r[i] * r[i + 1] * ki + mm[i] * r[i + 1] * g[i + 1] + mm[i] * mi1 * ki1
-            if i < m - 2:
-                s[i + 2, 2] = mm[i] * r[i + 2] * kap[i + 1]
+@njit(cache=True)
+def candidate(f, g, kap):
+    """R^T G R (pentadiagonal, lower band s[i, k] = S[i, i-k]) and J for F = R J R^T; growth of F's LDL^T."""
+    m = f.size
+    d, lm, grow = ldl(f, kap)
+    s = np.zeros((m, 4))
+    sig = np.ones(m)
+    if not np.isfinite(grow):
         return s, sig, grow
+    r = np.sqrt(np.abs(d))
+    mm = lm * r  # R[i + 1, i]
+    for i in range(m):
+        if d[i] < 0:
+            sig[i] = -1.0
+    for i in range(m):
+        ki = kap[i] if i < m - 1 else 0.0
+        gi1 = g[i + 1] if i < m - 1 else 0.0
+        s[i, 0] = r[i] * r[i] * g[i] + 2.0 * r[i] * mm[i] * ki + mm[i] * mm[i] * gi1
+        if i < m - 1:
+            ki1 = kap[i + 1] if i < m - 2 else 0.0
+            mi1 = mm[i + 1]
+            s[i + 1, 1] = r[i] * r[i + 1] * ki + mm[i] * r[i + 1] * g[i + 1] + mm[i] * mi1 * ki1
+        if i < m - 2:
+            s[i + 2, 2] = mm[i] * r[i + 2] * kap[i + 1]
+    return s, sig, grow
 
-    @njit(cache=True)
-    def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
-        """Steps 1-3: (code, eigenvalues (complex, M), growth, worst hyperbolic condition, dg, e2)."""
-        m = a.size
-        ar = a[::-1].copy()
-        br = b[::-1].copy()
-        kr = kap[::-1].copy()
-        best = np.inf
-        pick = 0
-        for c in range(4):
-            f = a if c == 0 else (ar if c == 1 else (b if c == 2 else br))
-            kk = kap if c % 2 == 0 else kr
-            _, _, grow = ldl(f, kk)
-            if grow < best:
-                best = grow
-                pick = c
-        z = np.zeros(m, dtype=np.complex128)
-        dg = np.zeros(m)
-        e2 = np.zeros(max(m - 1, 0))
-        if not best <= max_growth:
-            return 1, z, best, 0.0, dg, e2
-        if pick == 0:
-            s, sig, grow = candidate(a, b, kap)
-        elif pick == 1:
-            s, sig, grow = candidate(ar, br, kr)
-        elif pick == 2:
-            s, sig, grow = candidate(b, a, kap)
-        else:
-            s, sig, grow = candidate(br, ar, kr)
-        worst = reduce_pencil(s, sig, max_cond)
-        if not worst <= max_cond:
-            return 2, z, grow, worst, dg, e2
-        for i in range(m):
-            dg[i] = sig[i] * s[i, 0]
-        for i in range(m - 1):
-            e2[i] = sig[i] * sig[i + 1] * s[i + 1, 1] * s[i + 1, 1]
-        for i in range(m):
-            z[i] = dg[i]
-        if not tqlrat(z, e2, max_iter):
-            return 3, z, grow, worst, dg, e2
-        return 0, z, grow, worst, dg, e2
+@njit(cache=True)
+def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
+    """Steps 1-3: (code, eigenvalues (complex, M), growth, worst hyperbolic condition, dg, e2)."""
+    m = a.size
+    ar = a[::-1].copy()
+    br = b[::-1].copy()
+    kr = kap[::-1].copy()
+    best = np.inf
+    pick = 0
+    for c in range(4):
+        f = a if c == 0 else (ar if c == 1 else (b if c == 2 else br))
+        kk = kap if c % 2 == 0 else kr
+        _, _, grow = ldl(f, kk)
+        if grow < best:
+            best = grow
+            pick = c
+    z = np.zeros(m, dtype=np.complex128)
+    dg = np.zeros(m)
+    e2 = np.zeros(max(m - 1, 0))
+    if not best <= max_growth:
+        return 1, z, best, 0.0, dg, e2
+    if pick == 0:
+        s, sig, grow = candidate(a, b, kap)
+    elif pick == 1:
+        s, sig, grow = candidate(ar, br, kr)
+    elif pick == 2:
+        s, sig, grow = candidate(b, a, kap)
+    else:
+        s, sig, grow = candidate(br, ar, kr)
+    worst = reduce_pencil(s, sig, max_cond)
+    if not worst <= max_cond:
+        return 2, z, grow, worst, dg, e2
+    for i in range(m):
+        dg[i] = sig[i] * s[i, 0]
+    for i in range(m - 1):
+        e2[i] = sig[i] * sig[i + 1] * s[i + 1, 1] * s[i + 1, 1]
+    for i in range(m):
+        z[i] = dg[i]
+    if not tqlrat(z, e2, max_iter):
+        return 3, z, grow, worst, dg, e2
+    return 0, z, grow, worst, dg, e2
 
-    from workers.spectrum_structured import _kernels as _ss_kernels
+@njit(cache=True, error_model="numpy")
+def _norm(v, e):
+    a = abs(v.real) + abs(v.imag)
+    if a > 1e150:
+        return v * 1e-150, e + 150
+    if a < 1e-150 and a > 0:
+        return v * 1e150, e - 150
+    return v, e
 
-    det_band = _ss_kernels()[0]
-
-    @njit(cache=True, error_model="numpy")
-    def _norm(v, e):
-        a = abs(v.real) + abs(v.imag)
-        if a > 1e150:
-            return v * 1e-150, e + 150
-        if a < 1e-150 and a > 0:
-            return v * 1e150, e - 150
-        return v, e
-
-    @njit(cache=True, error_model="numpy")
-    def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
-        """Signed Weierstrass corrections of det(z - B A) (B A from its five diagonals ``bands``) at the real
-        roots ``re[ir]`` and the upper-half roots ``cx[ic]`` (their mirrors are roots too), written to ``wr[ir]``,
-        ``wc[ic]``. O(M) per root."""
-        m_total = bands.shape[0]
-        sgn = -1.0 if m_total % 2 == 1 else 1.0
-        w_r = np.zeros((3, 6))
-        w_c = np.zeros((3, 6), dtype=np.complex128)
-        nr = re.size
-        nc = cx.size
-        for ii in range(ir.size):
-            i = ir[ii]
-            x = re[i]
-            m, e = det_band(bands, x, w_r)
-            m = m * sgn
-            for j in range(nr):
-                if j != i:
-                    m = m / (x - re[j])
-                    m, e = _norm(m, e)
-            for j in range(nc):
-                d = x - cx[j]
-                m = m / (d.real * d.real + d.imag * d.imag)
+@njit(cache=True, error_model="numpy")
+def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
+    """Signed Weierstrass corrections of det(z - B A) (B A from its five diagonals ``bands``) at the real
+    roots ``re[ir]`` and the upper-half roots ``cx[ic]`` (their mirrors are roots too), written to ``wr[ir]``,
+    ``wc[ic]``. O(M) per root."""
+    m_total = bands.shape[0]
+    sgn = -1.0 if m_total % 2 == 1 else 1.0
+    w_r = np.zeros((3, 6))
+    w_c = np.zeros((3, 6), dtype=np.complex128)
+    nr = re.size
+    nc = cx.size
+    for ii in range(ir.size):
+        i = ir[ii]
+        x = re[i]
+        m, e = det_band(bands, x, w_r)
+        m = m * sgn
+        for j in range(nr):
+            if j != i:
+                m = m / (x - re[j])
                 m, e = _norm(m, e)
-            wv = m * 10.0 ** e if e > -300 else 0.0
-            if e > 300 or not np.isfinite(wv):
-                wv = 1e300
-            wr[i] = wv
-        for ii in range(ic.size):
-            i = ic[ii]
-            z = cx[i]
-            m, e = det_band(bands, z, w_c)
-            m = m * sgn
-            for j in range(nr):
-                m = m / (z - re[j])
-                m, e = _norm(m, e)
-            for j in range(nc):
-                if j != i:
-                    m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
-                    m, e = _norm(m, e)
-            m = m / (z - np.conj(z))
+        for j in range(nc):
+            d = x - cx[j]
+            m = m / (d.real * d.real + d.imag * d.imag)
             m, e = _norm(m, e)
-            wv = m * 10.0 ** e if e > -300 else 0.0j
-            if e > 300 or not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
-                wv = 1e300 + 0j
-            wc[i] = wv
+        wv = m * 10.0 ** e if e > -300 else 0.0
+        if e > 300 or not np.isfinite(wv):
+            wv = 1e300
+        wr[i] = wv
+    for ii in range(ic.size):
+        i = ic[ii]
+        z = cx[i]
+        m, e = det_band(bands, z, w_c)
+        m = m * sgn
+        for j in range(nr):
+            m = m / (z - re[j])
+            m, e = _norm(m, e)
+        for j in range(nc):
+            if j != i:
+                m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
+                m, e = _norm(m, e)
+        m = m / (z - np.conj(z))
+        m, e = _norm(m, e)
+        wv = m * 10.0 ** e if e > -300 else 0.0j
+        if e > 300 or not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
+            wv = 1e300 + 0j
+        wc[i] = wv
 
-    _KERNEL = (sigma_kernel, weierstrass, weierstrass_ba)
-    return _KERNEL
+
+
+def _kernel():
+    """The compiled kernels (numba's disk cache makes this cheap after the first process)."""
+    return sigma_kernel, weierstrass, weierstrass_ba
 
 
 def _lambda_bound(z: np.ndarray, r: np.ndarray, gamma: float) -> np.ndarray:

@@ -23,7 +23,7 @@ from workers import status as st
 
 __all__ = ["NOT_COMPUTED", "STABLE", "UNSTABLE", "FINITE_SIZE", "UNRESOLVED", "NO_STATE", "FLAGS", "FLAG_VALUES",
            "FLAG_MEANINGS", "NAMES", "STABILITY_TOL", "stability_tolerance", "Criterion", "DEFAULT_CRITERION",
-           "VARIABLES", "classify", "per_doubling_ratio", "judge_line", "lattice_scan"]
+           "VARIABLES", "VERDICT_SPECTRUM", "classify", "per_doubling_ratio", "judge_line", "lattice_scan"]
 
 NOT_COMPUTED = 0  # fill value: the unit has not written this point
 STABLE = 1  # max Re lambda <= tolerance on the reference lattice
@@ -46,6 +46,9 @@ NAMES = {v: k for k, v in FLAGS.items()}
 # of these for every Gamma, and below the smallest rates the verdict has to judge (finite-size rates of 1e-4 at
 # 200 cells), so it is not scaled with Gamma. docs/verdict.md has the argument; tests/test_verdict.py the bound.
 STABILITY_TOL = 1e-6
+
+# the phase-locked eigenvalue method on the larger lattices when the spec asks for "dense" (workers.stability)
+VERDICT_SPECTRUM = "tridiagonal"
 
 # the atlas variables this module adds: name -> dtype
 VARIABLES = {"verdict": "int8", "max_re_lambda_large": "float64", "cells_large": "int32"}
@@ -141,6 +144,10 @@ def _rates_on(omega: np.ndarray, c1: float, h: float, gamma: float, branch: int,
 
     if omega.size == 0:
         return np.empty(0)
+    if kw.get("spectrum", "dense") == "dense":
+        # the larger lattices' cost: the O(M^2) path, max Re lambda certified to 1e-10 against the dense one
+        # (far below converged_rtol and the tolerance), dense where it cannot certify (docs/verdict.md, Cost)
+        kw = {**kw, "spectrum": VERDICT_SPECTRUM}
     line = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False, **kw)
     rate = np.asarray(line.arrays["max_re_lambda"], dtype=float).copy()
     rate[line.arrays["status"] != st.OK] = np.nan

@@ -1,11 +1,13 @@
-"""Per-point cost of the phase-locked spectrum: the structured path against LAPACK's dense eigenvalues.
+"""Per-point cost of the phase-locked spectrum: the tridiagonal (or structured) path against LAPACK's dense eigenvalues.
 
-    python tests/benchmarks/bench_spectrum.py [--points 40] [--cells 50 100 200 400]
+    python tests/benchmarks/bench_spectrum.py [--points 40] [--cells 50 100 200 400] [--method tridiagonal]
 
 Along one omega line (c1 = 0.6, (Gamma, h) = (0.04, -0.05), branch -1, ``--points`` omega values over the
 whole branch), at each lattice size: the time per point of ``np.linalg.eigvals`` of the M x M matrix B A,
-of the ``"structured"`` path (workers.spectrum_structured, warm-started along the line, dense where it
-cannot certify), what fraction of its points it certified, and the largest |difference of max Re lambda|.
+of the ``--method`` path ("tridiagonal": workers.spectrum_tridiagonal; "structured": the simultaneous
+iteration of workers.spectrum_structured, warm-started along the line; both dense where they cannot
+certify, and that time is included), what fraction of its points it certified, and the largest
+|difference of max Re lambda|; then the growth of both costs from the smallest to the largest lattice.
 Then the leading-eigenmode cost (inverse iteration on the band, O(M)) against the former dense way
 (dense B A, dense A y, dense solve). One run, as ratios (the machine may be shared).
 """
@@ -23,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from workers import closed_forms as cf  # noqa: E402
 from workers import spectrum_structured as ss  # noqa: E402
+from workers import spectrum_tridiagonal as tri  # noqa: E402
 from workers.lattice import dense_to_banded  # noqa: E402
 from workers.stability import _ab_from_bands, _inverse_iteration, phase_locked_spectrum  # noqa: E402
 from workers.states import solve_line  # noqa: E402
@@ -60,8 +63,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=40)
     ap.add_argument("--cells", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--method", default="tridiagonal", choices=("tridiagonal", "structured"))
     args = ap.parse_args()
     ss._kernels()
+    tri._kernel()
     per = {}
     for cells in args.cells:
         pts, chi = states(cells, args.points)
@@ -70,12 +75,17 @@ def main():
         td = (time.perf_counter() - t0) / len(pts)
         for k in ss.STATS:
             ss.STATS[k] = 0
+        for k in list(tri.STATS):
+            tri.STATS[k] = 0
         tr = ss.Tracker()
         t0 = time.perf_counter()
-        fast = [phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False, method="structured",
+        fast = [phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False, method=args.method,
                                       tracker=tr) for nu, phi, lat in pts]
         tf = (time.perf_counter() - t0) / len(pts)
-        cert = 1 - (ss.STATS["dense_start"] + ss.STATS["dense_fallback"]) / max(1, ss.STATS["points"])
+        if args.method == "structured":
+            cert = 1 - (ss.STATS["dense_start"] + ss.STATS["dense_fallback"]) / max(1, ss.STATS["points"])
+        else:
+            cert = 1 - tri.STATS["fallback"] / max(1, tri.STATS["points"])
         dr = max(abs(a.max_re_lambda - b.max_re_lambda) for a, b in zip(dense, fast))
         sigmas = [GAMMA * GAMMA - (s.eigenvalues[: s.eigenvalues.size // 2] + GAMMA) ** 2 for s in dense]
         counts = np.array([np.sum(sg.imag > 1e-12) for sg in sigmas])
@@ -90,14 +100,14 @@ def main():
             tm[name] = (time.perf_counter() - t0) / len(pts)
         tm_new, tm_old = tm["new"], tm["old"]
         per[cells] = (td, tf)
-        print(f"cells={cells:4d} (M={pts[0][2].sites}): dense eigvals {1e3 * td:8.2f} ms/point, structured "
+        print(f"cells={cells:4d} (M={pts[0][2].sites}): dense eigvals {1e3 * td:8.2f} ms/point, {args.method} "
               f"{1e3 * tf:8.2f} ms/point, speed-up {td / tf:5.2f}x, certified {100 * cert:5.1f}% of points, "
               f"max |d max Re lambda| {dr:.1e}, complex pairs per point {ncomplex:.1f}, their number changes "
               f"between {100 * changed:.0f}% of consecutive points; "
               f"eigenmode {1e3 * tm_new:.3f} ms (was {1e3 * tm_old:.3f} ms, {tm_old / max(tm_new, 1e-9):.1f}x)")
     lo, hi = min(per), max(per)
     if lo != hi:
-        print(f"growth {lo} -> {hi} cells: dense {per[hi][0] / per[lo][0]:.1f}x, structured "
+        print(f"growth {lo} -> {hi} cells: dense {per[hi][0] / per[lo][0]:.1f}x, {args.method} "
               f"{per[hi][1] / per[lo][1]:.1f}x (aim at most 16x)")
 
 
