@@ -84,8 +84,11 @@ def _lattice(attrs: dict) -> dict[str, Any]:
 
 def panel_problem(sl, attrs: dict) -> wb.Panel:
     """The numerics' view of one panel slice (dims c1, omega) of an atlas with root attributes ``attrs``."""
+    max_re = (np.asarray(sl.max_re_lambda.transpose("c1", "omega").values, dtype=float) if "max_re_lambda" in sl
+              else None)
     return wb.Panel(np.asarray(sl.omega.values, dtype=float), np.asarray(sl.c1.values, dtype=float), classes(sl),
-                    float(sl.h), float(sl.gamma), int(sl.branch), unstable_tol=UNSTABLE_TOL, **_lattice(attrs))
+                    float(sl.h), float(sl.gamma), int(sl.branch), unstable_tol=UNSTABLE_TOL, max_re=max_re,
+                    **_lattice(attrs))
 
 
 def panel_table(result: wb.PanelResult, panel) -> Any:
@@ -135,6 +138,7 @@ def panel_table(result: wb.PanelResult, panel) -> Any:
     }
     ds = xr.Dataset({k: xr.Variable((d,), v, attrs=at) for k, (d, v, at) in data.items()})
     ds.attrs.update({"evaluations": int(result.evaluations), "unresolved_edges": int(result.unresolved_edges),
+                     "suspect_points": int(result.suspects),
                      "seconds": float(result.seconds), "panel": panel.name, "method": METHOD})
     return ds
 
@@ -160,6 +164,7 @@ def combine(tables: list, attrs: dict | None = None):
     ds.attrs = {"title": "traced stability and existence boundaries", "method": METHOD,
                 "panels": json.dumps([{"panel": t.attrs.get("panel"), "evaluations": t.attrs.get("evaluations"),
                                        "unresolved_edges": t.attrs.get("unresolved_edges"),
+                                       "suspect_points": t.attrs.get("suspect_points"),
                                        "seconds": t.attrs.get("seconds")} for t in tables]),
                 **(attrs or {})}
     return ds

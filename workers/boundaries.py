@@ -44,7 +44,7 @@ from workers.states import START_NU, _accept, continuation_settings
 
 __all__ = ["CLASS_NONE", "CLASS_STABLE", "CLASS_UNSTABLE", "CLASS_FINITE_SIZE", "CLASS_ENDED", "CLASS_OTHER",
            "KINDS", "TYPES", "FLAGS", "ENDS", "IMAG_TOL", "CODIM2_TOL", "Panel", "BoundaryPoint", "Curve",
-           "PanelResult", "PanelSolver", "trace_panel", "crossing_on_segment"]
+           "PanelResult", "PanelSolver", "trace_panel", "crossing_on_segment", "suspect_points", "SUSPECT_MARGIN"]
 
 # grid classes (the input; the sweep side derives them from the atlas's verdict or status)
 CLASS_NONE = 0  # no state by a closed form (below onset, not topological, ...) or not computed
@@ -60,6 +60,7 @@ TYPES = {"exponential": 1, "oscillatory": 2, "fold": 3}
 FLAGS = {"grid_edge": 1, "refined": 2, "type_change": 3, "band_edge": 4}
 ENDS = {"closed": 0, "grid_boundary": 1, "meets_boundary": 2}
 IMAG_TOL = 1e-6  # |Im lambda| below this at the crossing: exponential
+SUSPECT_MARGIN = 0.25  # a stable local maximum of max Re lambda above -SUSPECT_MARGIN * Gamma is a suspect
 CODIM2_TOL = 1e-7  # a type change is bisected down to this many grid cells along the curve
 
 # which class pairs each kind of boundary separates
@@ -83,6 +84,7 @@ class Panel:
     tol: float = 1e-10  # Newton tolerance (the atlas's solver.tol)
     max_iter: int = 30
     unstable_tol: float = 1e-8  # max Re lambda above this: unstable (the class of a recomputed point)
+    max_re: np.ndarray | None = None  # (n_c1, n_omega) max Re lambda of the grid, for :func:`suspect_points`
 
 
 @dataclass
@@ -112,6 +114,7 @@ class PanelResult:
     evaluations: int
     unresolved_edges: int  # grid edges whose recomputed ends did not bracket a crossing (or a fold not found)
     seconds: float = 0.0
+    suspects: int = -1  # stable grid points where a tongue may pass unseen (:func:`suspect_points`); -1: not judged
 
 
 @dataclass
@@ -402,7 +405,36 @@ def trace_panel(panel: Panel, *, finite_size: bool = False, existence: bool = Tr
         found, missed = _trace_kind(solver, kind, refine)
         curves += found
         unresolved += missed
-    return PanelResult(curves, solver.evaluations, unresolved, time.perf_counter() - t0)
+    suspects = -1 if panel.max_re is None or panel.gamma <= 0 else len(suspect_points(panel))
+    return PanelResult(curves, solver.evaluations, unresolved, time.perf_counter() - t0, suspects)
+
+
+def suspect_points(panel: Panel, margin: float = SUSPECT_MARGIN) -> list[tuple[int, int]]:
+    """Stable grid points past which an unstable tongue narrower than a grid cell may pass unseen (Gamma > 0).
+
+    A tongue that enters and leaves between two neighbouring grid points of the same class changes nothing at
+    the grid points: max Re lambda has the same sign at both ends (that is what the same class means), so no
+    sign change at the ends can seed it, and no grid-edge seeding is complete. What the grid does show is the
+    approach: a stable point where max Re lambda (continuous for Gamma > 0) has a strict local maximum along its
+    row or column, above -``margin`` Gamma (the damped plateau is -Gamma), is a place where the growth rate
+    rises toward zero and falls again between grid points. These points are counted (``suspects`` of the
+    panel), not traced. For Gamma = 0 every stable point has max Re lambda = 0 (a Hamiltonian spectrum), so
+    the grid carries no such sign: returns [] (docs/boundaries.md, "What it does not see").
+    """
+    if panel.max_re is None or panel.gamma <= 0:
+        return []
+    m = np.asarray(panel.max_re, dtype=float)
+    stable = np.asarray(panel.classes) == CLASS_STABLE
+    out = set()
+    for axis in (0, 1):
+        a = np.moveaxis(m, axis, 1)  # neighbours along the last axis
+        s = np.moveaxis(stable, axis, 1)
+        with np.errstate(invalid="ignore"):
+            peak = (a[:, 1:-1] > a[:, :-2]) & (a[:, 1:-1] > a[:, 2:]) & (a[:, 1:-1] > -margin * panel.gamma)
+        peak &= s[:, 1:-1] & np.isfinite(a[:, :-2]) & np.isfinite(a[:, 2:])
+        for r, c in zip(*np.nonzero(peak)):
+            out.add((int(r), int(c) + 1) if axis == 1 else (int(c) + 1, int(r)))
+    return sorted(out)
 
 
 def _trace_kind(solver: PanelSolver, kind: str, refine: int) -> tuple[list[Curve], int]:
