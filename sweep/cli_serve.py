@@ -88,6 +88,10 @@ def register(subparsers) -> None:
     p.add_argument("--header-timeout", type=_positive_float("--header-timeout"), default=d.header_timeout,
                    help=f"seconds a request head (request line and headers) may take to arrive "
                         f"(default {d.header_timeout:g})")
+    p.add_argument("--body-timeout", type=_positive_float("--body-timeout"), default=d.body_timeout,
+                   help=f"seconds a request body may take to arrive after its head (default {d.body_timeout:g})")
+    p.add_argument("--handshake-timeout", type=_positive_float("--handshake-timeout"), default=d.handshake_timeout,
+                   help=f"seconds a TLS handshake (--tls-cert) may take (default {d.handshake_timeout:g})")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
     p.add_argument("--log-max-bytes", type=int_at_least("--log-max-bytes", 1024), default=d.log_max_bytes,
@@ -264,6 +268,7 @@ def _serve(args) -> int:
                            cancel_timeout=args.cancel_timeout,
                            atlas_root=Path(args.atlas_dir).resolve() if args.atlas_dir else None,
                            max_connections=args.max_connections, header_timeout=args.header_timeout,
+                           body_timeout=args.body_timeout, handshake_timeout=args.handshake_timeout,
                            tls_cert=Path(args.tls_cert).resolve() if args.tls_cert else None,
                            tls_key=Path(args.tls_key).resolve() if args.tls_key else None,
                            behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes)
@@ -289,21 +294,21 @@ def _serve(args) -> int:
     # interval every socket read of the event loop waits up to 5 ms for the GIL while one of them runs
     # (measured: p99 of 100 concurrent polls 365 ms at 5 ms, 107 ms at 0.5 ms, 32 ms at 0.1 ms)
     sys.setswitchinterval(float(os.environ.get("SWEEP_SERVE_SWITCH_INTERVAL", "0.0001")))
-    import uvicorn
 
     from sweep.service.app import create_app
 
     if not has_tokens:
         logging.getLogger("sweep.service").warning("no token exists: the service is open to local users "
                                                    "(add one with `sweep serve token add USER`)")
-    from sweep.service.guard import Guard, Limits, guarded_protocol, raise_fd_limit
+    from sweep.service.guard import Guard, Limits, raise_fd_limit, serve
 
     # the connection cap must stay under the open-file limit, with room for the database, the atlases, the
     # dask client's sockets
     fds = raise_fd_limit()
     max_connections = max(1, min(config.max_connections, fds - 256))
     limits = Limits(header_timeout=config.header_timeout, max_header_bytes=config.max_header_bytes,
-                    max_request_line=config.max_request_line, max_connections=max_connections)
+                    max_request_line=config.max_request_line, max_connections=max_connections,
+                    body_timeout=config.body_timeout, handshake_timeout=config.handshake_timeout)
     app = create_app(config)
 
     def open_mode() -> bool:
@@ -311,10 +316,9 @@ def _serve(args) -> int:
 
     tls = {"ssl_certfile": os.fspath(config.tls_cert), "ssl_keyfile": os.fspath(config.tls_key)} \
         if config.tls_cert else {}
-    uvicorn.run(Guard(app, args.host, args.port, open_mode), host=args.host, port=args.port, workers=1,
-                log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None, lifespan="on",
-                access_log=args.access_log, http=guarded_protocol(limits), timeout_keep_alive=config.keep_alive_timeout,
-                server_header=False, **tls)
+    serve(Guard(app, args.host, args.port, open_mode), limits, host=args.host, port=args.port, workers=1,
+          log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None, lifespan="on",
+          access_log=args.access_log, timeout_keep_alive=config.keep_alive_timeout, server_header=False, **tls)
     return 0
 
 

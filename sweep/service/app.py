@@ -272,6 +272,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     summary_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-summary")
     streams: Counter[str] = Counter()  # user -> their open event streams
     stream_max_seconds = float(os.environ.get("SWEEP_SERVE_STREAM_MAX_SECONDS", config.stream_max_seconds))
+    page_max_bytes = int(os.environ.get("SWEEP_SERVE_PAGE_MAX_BYTES", config.page_max_bytes))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -487,7 +488,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
         items, size = [], 0
         for i, r in enumerate(rows):
             body = _campaign_json(r)
-            if items and size + len(body) > config.page_max_bytes:
+            if items and size + len(body) > page_max_bytes:
                 more, rows = True, rows[:i]
                 break
             items.append(body)
@@ -627,12 +628,19 @@ def create_app(config: ServiceConfig) -> FastAPI:
             return StreamingResponse(_stream(cid, user, start, request, release), media_type="text/event-stream",
                                      headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
                                      background=BackgroundTask(release))
-        evs = db().events(cid, after, limit)
-        last = evs[-1]["seq"] if evs else after
+        # a page stops at `limit` events or at about `page_max_bytes` (at least one event), whichever comes first:
+        # a thousand events with big data (failure messages) are several pages, not megabytes on the loop
+        items, size, last = [], 0, after
+        for e in db().events(cid, after, limit):
+            body = m.Event(seq=e["seq"], time=_dt(e["time"]), type=e["type"], data=e["data"]).model_dump_json()
+            if items and size + len(body) > page_max_bytes:
+                break
+            items.append(body)
+            size += len(body) + 1
+            last = e["seq"]
         finished = row["state"] in TERMINAL and not row["resubmit_requested"] and last >= row["last_seq"]
-        return m.EventPage(campaign_id=cid, events=[m.Event(seq=e["seq"], time=_dt(e["time"]), type=e["type"],
-                                                            data=e["data"]) for e in evs],
-                           last_seq=last, finished=finished)
+        return Response(f'{{"campaign_id":{json.dumps(cid)},"events":[{",".join(items)}],"last_seq":{last},'
+                        f'"finished":{json.dumps(finished)}}}', media_type="application/json")
 
     async def _stream(cid: str, user: User, last: int, request: Request, release):
         try:

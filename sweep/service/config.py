@@ -43,6 +43,8 @@ class ServiceConfig:
     # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
     # in max_header_bytes; past max_connections the longest-idle connection is closed
     header_timeout: float = 20.0
+    body_timeout: float = 30.0  # a request body must arrive whole within this (256 kB: at least ~9 kB/s)
+    handshake_timeout: float = 10.0  # a TLS handshake (--tls-cert) must end within this
     keep_alive_timeout: int = 5  # seconds an idle keep-alive connection stays open after a response
     max_header_bytes: int = 32 * 1024
     max_request_line: int = 8 * 1024

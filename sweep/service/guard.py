@@ -8,7 +8,11 @@
   longest for a request head is closed to make room, and a new one is refused (503, close) only when
   every connection is in a request. uvicorn itself only times out a keep-alive connection after a
   response, has no limit on the head with httptools, and its ``limit_concurrency`` answers 503 only to
-  a connection that sends a request: idle sockets were never closed.
+  a connection that sends a request: idle sockets were never closed. A request body must arrive whole
+  within ``body_timeout`` seconds of its head (else 408 and a close: uvicorn waits for a slow body
+  forever).
+- :func:`serve`: uvicorn with that protocol, and a TLS handshake (``--tls-cert``) that must end within
+  ``handshake_timeout`` seconds.
 - :class:`Guard`: an ASGI wrapper around the application. While the service is open (no token was ever
   added) it refuses a ``Host`` that is not the bound address (DNS rebinding: a web page whose name
   resolves to 127.0.0.1) and a cross-site ``Origin`` on requests that change something (a web page
@@ -36,7 +40,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Limits", "guarded_protocol", "Guard", "public_message", "private_state", "log_handler",
+__all__ = ["Limits", "guarded_protocol", "serve", "Guard", "public_message", "private_state", "log_handler",
            "raise_fd_limit", "BODY_TYPES"]
 
 log = logging.getLogger("sweep.service")
@@ -50,8 +54,10 @@ class Limits:
     """The front door's limits (see the module docstring); defaults in :class:`sweep.service.config.ServiceConfig`."""
 
     def __init__(self, header_timeout: float = 20.0, max_header_bytes: int = 32 * 1024,
-                 max_request_line: int = 8 * 1024, max_connections: int = 512):
-        self.header_timeout = header_timeout
+                 max_request_line: int = 8 * 1024, max_connections: int = 512, body_timeout: float = 30.0,
+                 handshake_timeout: float = 10.0):
+        self.header_timeout, self.body_timeout, self.handshake_timeout = header_timeout, body_timeout, \
+            handshake_timeout
         self.max_header_bytes = max_header_bytes
         self.max_request_line = max_request_line
         self.max_connections = max_connections
@@ -73,6 +79,8 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer = None
+        _body_timer = None
+        _in_body = False
         _head_bytes = 0
         _too_big: tuple[int, str, str] | None = None
 
@@ -120,9 +128,32 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             self.transport.write(_raw_response(status, reason, detail))
             self.transport.close()
 
+        def _body_timeout(self) -> None:
+            self._body_timer = None
+            if not self._in_body or self.transport.is_closing():
+                return
+            self._in_body = False
+            cycle = self.cycle
+            if cycle is not None and not cycle.response_started:
+                self.transport.write(_raw_response(408, "Request Timeout", f"the request body did not arrive "
+                                                                           f"within {limits.body_timeout:g} s"))
+            if cycle is not None:  # the application's next receive() says the client is gone
+                cycle.disconnected = True
+                cycle.message_event.set()
+            self.transport.close()
+
+        def _body_done(self) -> None:
+            self._in_body = False
+            if self._body_timer is not None:
+                self._body_timer.cancel()
+                self._body_timer = None
+
         def data_received(self, data: bytes) -> None:
             if self._head_timer is None and self._too_big is None:
                 super().data_received(data)
+                # a head whose body is still to come (most requests arrive whole: no timer for them)
+                if self._in_body and self._body_timer is None and not self.transport.is_closing():
+                    self._body_timer = self.loop.call_later(limits.body_timeout, self._body_timeout)
                 return
             self._head_bytes += len(data)
             super().data_received(data)
@@ -132,6 +163,8 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
                 self._too_big = self._over(len(getattr(self, "url", b"")), self._head_bytes)
             if self._too_big is not None:
                 self._refuse(*self._too_big)
+            elif self._in_body and self._body_timer is None:
+                self._body_timer = self.loop.call_later(limits.body_timeout, self._body_timeout)
 
         @staticmethod
         def _over(line: int, head: int) -> tuple[int, str, str] | None:
@@ -148,6 +181,7 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             head = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
             self._too_big = self._over(len(self.url), head)
             if self._too_big is None:
+                self._in_body = True  # until on_message_complete (in this read, for a request without a body)
                 super().on_headers_complete()
 
         def on_body(self, body: bytes) -> None:
@@ -155,6 +189,7 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
                 super().on_body(body)
 
         def on_message_complete(self) -> None:
+            self._body_done()
             if self._too_big is None:
                 super().on_message_complete()
 
@@ -165,9 +200,48 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
 
         def connection_lost(self, exc) -> None:
             self._head_done()
+            self._body_done()
             super().connection_lost(exc)
 
     return GuardedHttpToolsProtocol
+
+
+def serve(app, limits: Limits, **options: Any) -> None:
+    """``uvicorn.run(app, **options)`` with :func:`guarded_protocol` and a bounded TLS handshake.
+
+    uvicorn gives the event loop no handshake timeout (asyncio's default is 60 s) and cannot be told
+    one; the loop made here adds ``limits.handshake_timeout`` to every TLS server it creates. A
+    connection still in its handshake is not yet an HTTP connection (it is outside ``max_connections``):
+    this timeout is what bounds it."""
+    import sys
+
+    import uvicorn
+
+    class GuardedConfig(uvicorn.Config):
+        def get_loop_factory(self):
+            base = super().get_loop_factory()
+            return None if base is None else _handshake_bounded(base, limits.handshake_timeout)
+
+    server = uvicorn.Server(GuardedConfig(app, http=guarded_protocol(limits), **options))
+    server.run()
+    if not server.started:
+        sys.exit(3)  # uvicorn's STARTUP_FAILURE
+
+
+def _handshake_bounded(loop_factory: Callable[[], asyncio.AbstractEventLoop], timeout: float):
+    def factory() -> asyncio.AbstractEventLoop:
+        loop = loop_factory()
+        create_server = loop.create_server
+
+        async def bounded_create_server(*args, **kw):
+            if kw.get("ssl") is not None and kw.get("ssl_handshake_timeout") is None:
+                kw["ssl_handshake_timeout"] = timeout
+            return await create_server(*args, **kw)
+
+        loop.create_server = bounded_create_server
+        return loop
+
+    return factory
 
 
 def raise_fd_limit(target: int = 65536) -> int:
