@@ -197,16 +197,35 @@ class BoundedCache:
 class _PollFastPath:
     """ASGI fast path for the polling hot spot, ``GET /v1/campaigns/{id}`` with no query (no long poll).
 
+    It also refuses an event stream over its user's cap (429, as the route would).
     It answers only the plain success case, from the same pieces as the route (the token check, the
     owner check, the cached serialization); anything else (no or bad token, not found, not yours, a
     query string) goes on to the FastAPI route, which answers it the same way it always does. It saves
     the framework's routing and dependency resolution, most of a request's cost at 100 concurrent polls.
     """
 
-    def __init__(self, app, lookup):
-        self.app, self.lookup = app, lookup
+    def __init__(self, app, lookup, stream_refusal=None, retry_after: int = 30):
+        self.app, self.lookup, self.stream_refusal, self.retry_after = app, lookup, stream_refusal, retry_after
 
     async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "GET" and self.stream_refusal is not None and \
+                scope["path"].endswith("/events"):
+            # an event stream over its user's cap is refused here, before the framework: a client that
+            # retries at once costs the loop a token check, not a whole route (measured: about a hundred
+            # refusals a second from one user who holds a hundred would-be streams)
+            headers = dict(scope["headers"])
+            if b"text/event-stream" in headers.get(b"accept", b""):
+                try:
+                    refusal = self.stream_refusal(headers.get(b"authorization", b"").decode("latin-1") or None)
+                except Exception:  # the route answers (and logs) it
+                    refusal = None
+                if refusal is not None:
+                    await send({"type": "http.response.start", "status": 429,
+                                "headers": [(b"content-type", PROBLEM.encode()),
+                                            (b"content-length", str(len(refusal)).encode()),
+                                            (b"retry-after", b"%d" % self.retry_after)]})
+                    await send({"type": "http.response.body", "body": refusal})
+                    return
         if scope["type"] == "http" and scope["method"] == "GET" and not scope.get("query_string"):
             path = scope["path"]
             prefix = f"{API_PREFIX}/campaigns/"
@@ -803,7 +822,24 @@ def create_app(config: ServiceConfig) -> FastAPI:
     from sweep.service import routes_atlas, routes_dashboard  # the atlas over HTTP; the dashboard at /ui
     app.include_router(routes_atlas.atlas_router(API_PREFIX, UserDep, visible, ProblemError, _responses))
     routes_dashboard.install(app, API_PREFIX, UserDep, visible, ProblemError, _responses)
-    app.add_middleware(_PollFastPath, lookup=poll_lookup)
+    def stream_refusal(authorization: str | None) -> bytes | None:
+        """The 429 body for a user already at the stream cap (None: let the route decide)."""
+        if "db" not in db_holder:
+            return None
+        try:
+            user = authenticate(db(), authorization)
+        except AuthError:
+            return None
+        open_now = streams[user.name]
+        if open_now < config.user_max_streams:
+            return None
+        return json.dumps({"type": "https://sweep.invalid/problems/cap", "title": "Too many event streams",
+                           "status": 429, "detail": f"{user.name} has {open_now} open event streams; the cap is "
+                           f"{config.user_max_streams} (close one, or poll `GET {API_PREFIX}/campaigns/{{id}}?wait=`)"}
+                          ).encode()
+
+    app.add_middleware(_PollFastPath, lookup=poll_lookup, stream_refusal=stream_refusal,
+                       retry_after=config.retry_after)
     app.openapi = lambda: _openapi(app)
     return app
 
