@@ -15,7 +15,8 @@ counts above, the two phases, and a 600 s overall limit. Loopback only.
 
 Prints one JSON object: p50/p99 of each probe in each phase, the ratios abused/quiet (target: p99
 within 2x), and what the abuser got (summaries answered, streams refused, idle connections the server
-closed). The caps on summaries and streams per user belong to the service; this script only measures.
+closed), and the CPU share of the service and of the abuser.
+The caps on summaries and streams per user belong to the service; this script only measures.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ sys.path.insert(0, os.fspath(Path(__file__).resolve().parents[2]))
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
+import psutil  # noqa: E402
 
 from tests.test_service_support import Service, add_token, tiny_spec, wait_state  # noqa: E402
 
@@ -142,6 +144,16 @@ def probe(svc: Service, token: str, cid: str, seconds: float) -> dict[str, np.nd
     return {k: np.asarray(v) for k, v in lat.items()}
 
 
+def _with_cpu(run, *procs: psutil.Process):
+    """``run()`` and the CPU time of each of ``procs`` meanwhile, as a share of one core."""
+    before = [p.cpu_times() for p in procs]
+    t0 = time.monotonic()
+    value = run()
+    wall = time.monotonic() - t0
+    return value, [round((a.user + a.system - b.user - b.system) / wall, 3)
+                   for a, b in zip((p.cpu_times() for p in procs), before)]
+
+
 def _stats(a: np.ndarray) -> dict[str, float]:
     return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
             "max_ms": float(a.max())}
@@ -179,7 +191,8 @@ def main() -> None:
                 r = b.post("/campaigns", json=victim_spec())
                 r.raise_for_status()
                 cid = r.json()["id"]
-            quiet = probe(svc, bob, cid, args.seconds)
+            service = psutil.Process(svc.proc.pid)
+            quiet, quiet_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), service)
             ctx = mp.get_context("spawn")
             ready, out = ctx.Event(), ctx.Queue()
             proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, stream_cid, args.summaries, args.streams,
@@ -188,7 +201,8 @@ def main() -> None:
             if not ready.wait(60):
                 raise RuntimeError("the abuser did not start")
             time.sleep(2)  # let it open its connections
-            abused = probe(svc, bob, cid, args.seconds)
+            abused, abused_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), service,
+                                           psutil.Process(proc.pid))
             abuse_stats = out.get(timeout=120)
             proc.join(timeout=30)
             with svc.client(bob) as b:
@@ -203,6 +217,10 @@ def main() -> None:
         result[name] = {"quiet": q, "abused": a, "p99_ratio": a["p99_ms"] / q["p99_ms"],
                         "p50_ratio": a["p50_ms"] / q["p50_ms"]}
     result["abuser"] = abuse_stats
+    # share of one core: the service process when quiet; the service and the abuser when abused (a
+    # service far from 1.0 is not saturated: its tail is the wait for a core on a busy machine)
+    result["cpu_share"] = {"service_quiet": quiet_cpu[0], "service_abused": abused_cpu[0],
+                           "abuser": abused_cpu[1]}
     result["target_p99_ratio"] = 2.0
     result["within_target"] = all(result[n]["p99_ratio"] <= 2.0 for n in ("health", "progress"))
     result["load_average"] = os.getloadavg()
