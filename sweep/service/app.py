@@ -795,6 +795,14 @@ def create_app(config: ServiceConfig) -> FastAPI:
     from sweep.service import routes_atlas, routes_dashboard  # the atlas over HTTP; the dashboard at /ui
     app.include_router(routes_atlas.atlas_router(API_PREFIX, UserDep, visible, ProblemError, _responses))
     routes_dashboard.install(app, API_PREFIX, UserDep, visible, ProblemError, _responses)
+    from sweep.service import routes_boundaries, routes_live  # the live list stream; boundaries on the engine
+
+    routes_live.install(app, API_PREFIX, user_dep=UserDep, current_user=current_user, db=db, dispatcher=dispatcher,
+                        config=config, streams=streams, campaign_json=_campaign_json, problem=ProblemError,
+                        stream_max_seconds=stream_max_seconds, recheck_seconds=AUTH_RECHECK_SECONDS,
+                        responses=_responses)
+    routes_boundaries.install(app, API_PREFIX, user_dep=UserDep, visible=visible, db=db, dispatcher=dispatcher,
+                              problem=ProblemError, responses=_responses)
     app.add_middleware(_PollFastPath, lookup=poll_lookup)
     app.openapi = lambda: _openapi(app)
     return app

@@ -92,6 +92,7 @@ class Dispatcher:
         self.transient: dict[str, int] = {}  # campaign -> runs in a row that ended in a transient error
         self.not_before: dict[str, float] = {}  # campaign -> when it may start again (after a transient error)
         self.closing = False
+        self.tracing: set[str] = set()  # spec hashes whose atlas is being traced (routes_boundaries): not started
         self._wake = asyncio.Event()
         self._waiters: set[asyncio.Future] = set()
         self._tasks: list[asyncio.Task] = []
@@ -370,7 +371,7 @@ class Dispatcher:
         free = self.config.max_running - len(running)
         if free <= 0:
             return
-        busy = {r["spec_hash"] for r in running}
+        busy = {r["spec_hash"] for r in running} | self.tracing
         queued = [r for r in self.db.query("SELECT id, owner, priority, number, spec_hash FROM campaigns "
                                            "WHERE state = 'queued' AND cancel_requested = 0")
                   if r["spec_hash"] not in busy and self.not_before.get(r["id"], 0) <= time.monotonic()]

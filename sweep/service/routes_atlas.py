@@ -7,7 +7,8 @@ the atlas lazily through fsspec's HTTP file system, also while the campaign runs
 written is 404, which zarr reads as the fill value (``status`` 0, not computed). ``Range: bytes=a-b``
 is answered with 206. Every answer has a strong ``ETag`` (the SHA-256 of the file; ``If-None-Match``
 gives 304); the chunks of a campaign that succeeded with no failed unit are ``immutable`` (nothing
-rewrites them), everything else must be revalidated. ``GET /v1/campaigns/{id}/zarr`` is the store's
+rewrites them), everything else (the metadata, the traced ``boundaries`` and ``boundary_panels`` groups,
+which a tracing with other options replaces) must be revalidated. ``GET /v1/campaigns/{id}/zarr`` is the store's
 manifest (each key, size and SHA-256), which ``sweep fetch`` copies and verifies against.
 
 A key is a ``/``-separated list of names of ``[A-Za-z0-9_.-]`` not starting with a dot (``..``, the
@@ -33,6 +34,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,254}$")
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
 IMMUTABLE = "private, max-age=31536000, immutable"
 REVALIDATE = "private, no-cache"
+REWRITTEN_GROUPS = ("boundaries", "boundary_panels")  # groups a later `boundaries` tracing replaces
 _digests: dict[tuple, str] = {}
 
 
@@ -123,7 +125,9 @@ def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, 
 
     def cache_control(row: dict[str, Any], key: str) -> str:
         done = row["state"] == "succeeded" and not row["units_failed"] and not row["resubmit_requested"]
-        return IMMUTABLE if done and key.rsplit("/", 1)[-1] != "zarr.json" else REVALIDATE
+        # the traced boundaries' groups are rewritten by a tracing with other options (or a retrace)
+        rewritten = key.rsplit("/", 1)[-1] == "zarr.json" or key.split("/", 1)[0] in REWRITTEN_GROUPS
+        return IMMUTABLE if done and not rewritten else REVALIDATE
 
     @router.get("/campaigns/{cid}/zarr", summary="the atlas store's manifest: every key, its size and SHA-256",
                 responses=responses(404))

@@ -67,10 +67,22 @@ function logout(message) {
 }
 
 // ---------------------------------------------------------------- the list of campaigns and the queue
-async function refreshList() {
-  const [page, queue] = await Promise.all([api("GET", "/campaigns?limit=200"), api("GET", "/queue")]);
-  const body = document.querySelector("#campaigns tbody");
-  body.replaceChildren(...page.items.slice().reverse().map(c => {
+// The list follows the per-user event stream GET /v1/events (server-sent events read through fetch, so that
+// they carry the bearer header): `ids` at each connection, then `campaign`, `removed` and `queue` events. The
+// stream reconnects with Last-Event-ID (a cursor: the campaigns changed since are sent again); after three
+// failed connections in a row the list falls back to polling every 5 s, and tries the stream again after 30 s.
+const sleep = ms => new Promise(res => setTimeout(res, ms));
+
+function queueText(q) {
+  return `queue: ${q.running} running, ${q.queued} queued (all users; at most ${q.max_running} at once)` +
+    (q.scheduler_connected ? "" : " — the scheduler is not connected");
+}
+
+function renderList(me) {
+  if (view !== me) return;
+  const rows = [...me.rows.values()].sort((a, b) => (b.created || "").localeCompare(a.created || "") ||
+                                                    b.id.localeCompare(a.id));
+  document.querySelector("#campaigns tbody").replaceChildren(...rows.slice(0, 200).map(c => {
     const p = c.progress;
     return el("tr", { "data-id": c.id, "data-state": c.state },
       el("td", {}, el("a", { href: "#/c/" + c.id }, c.id)),
@@ -78,18 +90,114 @@ async function refreshList() {
       el("td", { class: "points" }, `${p.points_done}/${p.points_total} (${pct(p)} %)`),
       el("td", {}, fmtRate(p.points_per_second)), el("td", {}, fmtDuration(p.eta_seconds)), el("td", {}, c.priority));
   }));
-  document.getElementById("queue-line").textContent =
-    `queue: ${queue.running.length} running, ${queue.queued.length} queued (all users; at most ` +
-    `${queue.caps.max_running} at once)` + (queue.scheduler_connected ? "" : " — the scheduler is not connected");
+  if (me.queue) document.getElementById("queue-line").textContent = queueText(me.queue);
+}
+
+function scheduleList(me) {
+  if (me.renderPending) return;
+  me.renderPending = true;
+  setTimeout(() => { me.renderPending = false; renderList(me); }, 50);
+}
+
+// the fallback: one page of campaigns and the queue
+async function pollList(me) {
+  const [page, queue] = await Promise.all([api("GET", "/campaigns?limit=200"), api("GET", "/queue")]);
+  if (view !== me) return;
+  me.rows = new Map(page.items.map(c => [c.id, c]));
+  me.queue = { running: queue.running.length, queued: queue.queued.length, max_running: queue.caps.max_running,
+               scheduler_connected: queue.scheduler_connected };
+  renderList(me);
+}
+
+function sseBlocks(reader, onEvent) {
+  // calls onEvent({id, type, data}) per event; resolves when the stream closes (or onEvent returns true)
+  return (async () => {
+    let buf = "";
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) return "closed";
+      buf += value;
+      let k;
+      while ((k = buf.indexOf("\n\n")) >= 0) {
+        const block = buf.slice(0, k); buf = buf.slice(k + 2);
+        let type = "message", data = "", id = null;
+        for (const line of block.split("\n")) {
+          if (line.startsWith("event:")) type = line.slice(6).trim();
+          else if (line.startsWith("data:")) data += line.slice(5).trim();
+          else if (line.startsWith("id:")) id = line.slice(3).trim();
+        }
+        if (!data) continue;
+        if (onEvent({ id, type, data: JSON.parse(data) })) return "end";
+      }
+    }
+  })();
+}
+
+async function listStream(me) {
+  const ctrl = new AbortController();
+  me.stream = ctrl;
+  const headers = { "Accept": "text/event-stream", "Content-Type": "application/json" };
+  if (token()) headers["Authorization"] = "Bearer " + token();
+  if (me.cursor) headers["Last-Event-ID"] = me.cursor;
+  const r = await fetch("/v1/events", { headers, signal: ctrl.signal, credentials: "omit", cache: "no-store" });
+  if (r.status === 401) { logout("the token was refused"); return "401"; }
+  if (!r.ok || !(r.headers.get("content-type") || "").startsWith("text/event-stream")) {
+    throw new Error("list stream: " + r.status);
+  }
+  const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
+  return sseBlocks(reader, ev => {
+    if (view !== me) return true;
+    if (ev.type === "ids") {
+      const keep = new Set(ev.data);
+      for (const id of [...me.rows.keys()]) if (!keep.has(id)) me.rows.delete(id);
+      document.getElementById("list").dataset.live = "stream";
+      me.connections += 1;
+      document.getElementById("list").dataset.connections = me.connections;
+    } else if (ev.type === "campaign") me.rows.set(ev.data.id, ev.data);
+    else if (ev.type === "removed") me.rows.delete(ev.data.id);
+    else if (ev.type === "queue") me.queue = ev.data;
+    else if (ev.type === "error") return true;
+    if (ev.id) me.cursor = ev.id;
+    scheduleList(me);
+    return false;
+  });
+}
+
+async function followList(me) {
+  let failures = 0;
+  while (view === me) {
+    try {
+      const how = await listStream(me);
+      if (how === "401") return;
+      failures = 0;  // closed by the server (its time limit): reconnect at once, with the cursor
+    } catch (e) {
+      if (e.name === "AbortError" || view !== me) return;
+      failures += 1;
+    }
+    if (view !== me) return;
+    if (failures >= 3) {
+      document.getElementById("list").dataset.live = "poll";
+      const until = Date.now() + 30000;
+      while (view === me && Date.now() < until) {
+        await pollList(me).catch(e => { document.getElementById("queue-line").textContent = e.message; });
+        await sleep(5000);
+      }
+      failures = 2;  // one more failed connection and the list polls again
+    } else if (failures) {
+      await sleep(1000 * failures);
+    }
+  }
 }
 
 function openList() {
   stopView();
   view.name = "list";
+  view.rows = new Map(); view.queue = null; view.cursor = null; view.connections = 0;
+  const list = document.getElementById("list");
+  list.dataset.live = ""; list.dataset.connections = 0;
+  document.querySelector("#campaigns tbody").replaceChildren();
   show("list");
-  const tick = () => refreshList().catch(e => { document.getElementById("queue-line").textContent = e.message; });
-  tick();
-  view.timer = setInterval(tick, 2000);
+  followList(view);
 }
 
 // ---------------------------------------------------------------- one campaign
@@ -111,6 +219,7 @@ function renderCampaign(c) {
   if (document.activeElement !== prio) prio.value = c.priority;
   document.getElementById("c-cancel").disabled = !["queued", "running"].includes(c.state) || c.cancel_requested;
   document.getElementById("c-resubmit").disabled = ACTIVE.includes(c.state) || c.resubmit_requested;
+  document.getElementById("c-trace").disabled = ACTIVE.includes(c.state) || c.resubmit_requested;
 }
 
 function renderSummary(rows) {
@@ -122,10 +231,14 @@ function renderSummary(rows) {
     el("td", {}, num(r.max_re_lambda, 3)), el("td", {}, f(r.omega_at)), el("td", {}, f(r.c1_at)))));
 }
 
-function tipText(cell) {
-  return `ω = ${cell.omega}  c1 = ${cell.c1}\nmax Re λ = ${num(cell.max_re_lambda, 6)}\n` +
-    `Im λ = ${num(cell.leading_imag, 6)}\npower = ${num(cell.power, 6)}\nverdict = ${cell.verdict || "—"}\n` +
-    `status = ${cell.status}` + (cell.marks.length ? `\nmarks = ${cell.marks.join(", ")}` : "");
+function tipText(data, p, k) {
+  const v = p.verdict[k], s = p.status[k];
+  const marks = data.marks.filter((m, bit) => (p.marks[k] >> bit) & 1);
+  const no = p.omega.length, i = Math.floor(k / no), j = k % no;
+  return `ω = ${p.omega[j]}  c1 = ${p.c1[i]}\nmax Re λ = ${num(p.max_re_lambda[k], 6)}\n` +
+    `Im λ = ${num(p.leading_imag[k], 6)}\npower = ${num(p.power[k], 6)}\n` +
+    `verdict = ${v < 0 ? "—" : (data.verdict_names[v] || v)}\nstatus = ${data.status_names[s] || s}` +
+    (marks.length ? `\nmarks = ${marks.join(", ")}` : "");
 }
 
 function patterns(defs) {
@@ -136,55 +249,103 @@ function patterns(defs) {
   defs.append(dots, slash);
 }
 
+// the fractional index of v on an axis (piecewise linear; extrapolated past its ends)
+function axisIndex(axis, v) {
+  const n = axis.length;
+  if (n < 2) return 0;
+  let k = 0;
+  while (k < n - 2 && v > axis[k + 1]) k++;
+  return k + (v - axis[k]) / (axis[k + 1] - axis[k]);
+}
+
 function renderHeatmap(data) {
   const root = document.getElementById("panels");
   const tip = document.getElementById("tip");
   root.dataset.pointsDrawn = data.points_drawn;
+  root.dataset.traced = data.traced ? "1" : "0";
   const legend = document.getElementById("legend");
   legend.replaceChildren("max Re λ (symlog, shared by the panels): ",
     ...data.scale.flatMap(s => [el("span", { class: "swatch", bg: s.colour }), num(s.value, 1)]),
     el("span", { class: "swatch", bg: data.greys.below_onset }), "below onset (no state)",
     el("span", { class: "swatch", bg: data.greys.no_state }), "no state (not converged, …)",
     " · dots: finite-size instability (verdict) · ring: unresolved (verdict) · slashes: delocalized state" +
-    " · dashed: existence region 0 < ν_s < |c2 − c1|");
+    " · dashed: existence region 0 < ν_s < |c2 − c1| · " +
+    (data.traced ? "traced boundaries: solid exponential, dash-dotted oscillatory (grey: finite-size, green: " +
+                   "fold), circles: type change, squares: band edge"
+                 : "black contour: grid stability boundary (not traced yet)"));
   root.replaceChildren(...data.panels.map(p => {
     const nx = p.omega.length, ny = p.c1.length;
     const cw = Math.max(6, Math.min(36, Math.floor(420 / nx))), ch = Math.max(6, Math.min(36, Math.floor(300 / ny)));
     const left = 44, top = 6, W = left + nx * cw + 8, H = top + ny * ch + 30;
-    const s = svg("svg", { width: W, height: H, "data-branch": p.branch, "data-gamma": p.gamma, "data-h": p.h });
+    const s = svg("svg", { width: W, height: H, "data-branch": p.branch, "data-gamma": p.gamma, "data-h": p.h,
+                           "data-left": left, "data-top": top, "data-cw": cw, "data-ch": ch });
     const defs = svg("defs"); patterns(defs); s.append(defs);
     s.append(svg("rect", { x: left, y: top, width: nx * cw, height: ny * ch, fill: "#fff", stroke: "#999" }));
     const x = j => left + j * cw, y = i => top + (ny - 1 - i) * ch;  // c1 grows upwards, as in `sweep plot`
-    for (const c of p.cells) {
-      const r = svg("rect", { class: "cell", x: x(c.j), y: y(c.i), width: cw, height: ch, fill: c.colour,
-                              "data-omega": c.omega, "data-c1": c.c1, "data-status": c.status,
-                              "data-verdict": c.verdict || "", "data-stability": c.stability || "" });
+    // data -> pixels: the centre of cell (i, j) is at index (i, j)
+    const px = w => left + (axisIndex(p.omega, w) + 0.5) * cw, py = c => top + (ny - 0.5 - axisIndex(p.c1, c)) * ch;
+    const inside = q => q[0] >= left - 0.01 && q[0] <= left + nx * cw + 0.01 && q[1] >= top - 0.01 &&
+                        q[1] <= top + ny * ch + 0.01;
+    for (let k = 0; k < p.status.length; k++) {
+      if (p.status[k] === 0) continue;  // not computed: not drawn
+      const i = Math.floor(k / nx), j = k % nx;
+      const st = p.stability[k];
+      const r = svg("rect", { class: "cell", x: x(j), y: y(i), width: cw, height: ch, fill: data.palette[p.colour[k]],
+                              "data-omega": p.omega[j], "data-c1": p.c1[i],
+                              "data-status": data.status_names[p.status[k]] || p.status[k],
+                              "data-verdict": p.verdict[k] < 0 ? "" : (data.verdict_names[p.verdict[k]] || ""),
+                              "data-stability": data.stability_names[st] || "" });
       r.addEventListener("mousemove", ev => {
-        tip.textContent = tipText(c); tip.hidden = false;
+        tip.textContent = tipText(data, p, k); tip.hidden = false;
         tip.style.left = (ev.clientX + 14) + "px"; tip.style.top = (ev.clientY + 14) + "px";
       });
       r.addEventListener("mouseleave", () => { tip.hidden = true; });
       s.append(r);
-      for (const m of c.marks) {
+      data.marks.forEach((m, bit) => {
+        if (!((p.marks[k] >> bit) & 1)) return;
         if (m === "unresolved") {
-          s.append(svg("circle", { class: "mark mark-unresolved", cx: x(c.j) + cw / 2, cy: y(c.i) + ch / 2,
+          s.append(svg("circle", { class: "mark mark-unresolved", cx: x(j) + cw / 2, cy: y(i) + ch / 2,
                                    r: Math.min(cw, ch) / 3, fill: "none", stroke: "#000", "stroke-width": 1,
                                    "pointer-events": "none" }));
         } else {
-          s.append(svg("rect", { class: "mark mark-" + m, x: x(c.j), y: y(c.i), width: cw, height: ch,
+          s.append(svg("rect", { class: "mark mark-" + m, x: x(j), y: y(i), width: cw, height: ch,
                                  fill: `url(#hatch-${m})`, "pointer-events": "none" }));
         }
-      }
+      });
     }
-    // the analytic existence region (dashed), in the cells' coordinates
-    const w0 = p.omega[0], dw = nx > 1 ? p.omega[1] - p.omega[0] : 1, c0 = p.c1[0], dc = ny > 1 ? p.c1[1] - p.c1[0] : 1;
+    const polyline = (pts, attrs) => {
+      const shown = pts.filter(q => q[0] != null && q[1] != null);
+      const pix = shown.map(q => [px(q[0]), py(q[1])]);
+      if (pix.length < 2) return;
+      s.append(svg("polyline", { points: pix.map(q => q[0].toFixed(2) + "," + q[1].toFixed(2)).join(" "),
+                                 "data-points": shown.map(q => q.join(",")).join(" "), fill: "none",
+                                 "pointer-events": "none", ...attrs }));
+    };
+    // the analytic existence region (dashed), clipped to the grid
     for (const line of p.existence) {
-      const pts = line.filter(q => q[0] != null).map(q => [left + ((q[0] - w0) / dw + 0.5) * cw,
-                                                           top + (ny - 0.5 - (q[1] - c0) / dc) * ch])
-        .filter(q => q[0] >= left && q[0] <= left + nx * cw && q[1] >= top && q[1] <= top + ny * ch);
-      if (pts.length > 1) s.append(svg("polyline", { points: pts.map(q => q.join(",")).join(" "), fill: "none",
-                                                     stroke: "#000", "stroke-dasharray": "4,3",
-                                                     "pointer-events": "none" }));
+      const pts = line.filter(q => q[0] != null && inside([px(q[0]), py(q[1])]));
+      polyline(pts, { class: "existence", stroke: "#000", "stroke-dasharray": "4,3" });
+    }
+    // the grid stability contour until the atlas is traced, then the traced boundaries (as `sweep plot`)
+    for (const line of p.contour) polyline(line, { class: "contour", stroke: "#000", "stroke-width": 0.8 });
+    if (p.boundaries) {
+      for (const line of p.boundaries.lines) {
+        const st = data.boundary_styles[line.kind + "/" + line.type] || { stroke: "#000", width: 1, dash: null };
+        const attrs = { class: `boundary boundary-${line.kind} boundary-${line.type}`, stroke: st.stroke,
+                        "stroke-width": st.width, "data-kind": line.kind, "data-type": line.type,
+                        "data-curve": line.curve };
+        if (st.dash) attrs["stroke-dasharray"] = st.dash.join(",");
+        polyline(line.points, attrs);
+      }
+      for (const m of p.boundaries.markers) {
+        for (const q of m.points) {
+          const cx = px(q[0]), cy = py(q[1]);
+          const attrs = { class: `codim2 codim2-${m.flag}`, fill: "#fff", stroke: "#000", "stroke-width": 0.9,
+                          "data-omega": q[0], "data-c1": q[1], "pointer-events": "none" };
+          s.append(m.marker === "circle" ? svg("circle", { cx, cy, r: 3.5, ...attrs })
+                                         : svg("rect", { x: cx - 3.2, y: cy - 3.2, width: 6.4, height: 6.4, ...attrs }));
+        }
+      }
     }
     for (const [i, c1] of p.c1.entries()) {
       if (ny <= 8 || i % Math.ceil(ny / 8) === 0) {
@@ -200,7 +361,7 @@ function renderHeatmap(data) {
     }
     const xl = svg("text", { x: left + nx * cw / 2, y: H - 4, "text-anchor": "middle" }); xl.textContent = "ω";
     s.append(xl);
-    return el("div", { class: "panel" }, el("h3", {}, p.label + ` (${p.cells.length} of ${nx * ny} points)`), s);
+    return el("div", { class: "panel" }, el("h3", {}, p.label + ` (${p.points_drawn} of ${nx * ny} points)`), s);
   }));
 }
 
@@ -238,35 +399,25 @@ async function streamEvents(cid) {
                                                                          credentials: "omit", cache: "no-store" });
   if (!r.ok) throw new Error("events: " + r.status);
   const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
-  let buf = "";
-  for (;;) {
-    const { value, done } = await reader.read();
-    if (done) return "closed";
-    buf += value;
-    let k;
-    while ((k = buf.indexOf("\n\n")) >= 0) {
-      const block = buf.slice(0, k); buf = buf.slice(k + 2);
-      let type = "message", data = "";
-      for (const line of block.split("\n")) {
-        if (line.startsWith("event:")) type = line.slice(6).trim();
-        else if (line.startsWith("data:")) data += line.slice(5).trim();
-      }
-      if (!data) continue;
-      if (type === "end") return "end";
-      const ev = JSON.parse(data);
-      view.seq = Math.max(view.seq, ev.seq);
-      addEvent(ev);
-      api("GET", `/campaigns/${cid}`).then(c => { if (view.cid === cid) renderCampaign(c); }).catch(() => {});
-      scheduleAtlas(cid);
-    }
-  }
+  let ended = false;
+  const how = await sseBlocks(reader, ev => {
+    if (view.cid !== cid) return true;
+    if (ev.type === "end") { ended = true; return true; }
+    if (ev.type === "error") return true;
+    view.seq = Math.max(view.seq, ev.data.seq);
+    addEvent(ev.data);
+    api("GET", `/campaigns/${cid}`).then(c => { if (view.cid === cid) renderCampaign(c); }).catch(() => {});
+    scheduleAtlas(cid);
+    return false;
+  });
+  return ended ? "end" : how;
 }
 
 async function followCampaign(cid) {
   // the stream until the campaign ends; then a long poll for a resubmission, which starts the stream again
   while (view.cid === cid) {
     try {
-      await streamEvents(cid);
+      if (await streamEvents(cid) !== "end") { await sleep(200); continue; }  // closed by the server (its time limit)
     } catch (e) {
       if (e.name === "AbortError" || view.cid !== cid) return;
       await new Promise(res => setTimeout(res, 2000));
@@ -340,6 +491,15 @@ document.addEventListener("DOMContentLoaded", () => {
     action("POST", `/campaigns/${view.cid}/cancel`, {}, "cancel requested"));
   document.getElementById("c-resubmit").addEventListener("click", async () => {
     await action("POST", `/campaigns/${view.cid}/resubmit`, {}, "resubmitted");
+  });
+  document.getElementById("c-trace").addEventListener("click", async () => {
+    const msg = document.getElementById("c-action-msg");
+    try {
+      const b = await api("POST", `/campaigns/${view.cid}/boundaries`, {});
+      msg.textContent = b.state === "tracing" ? "tracing the boundaries…" : "boundaries: " + b.state; msg.className = "";
+    } catch (e) {
+      msg.textContent = e.message; msg.className = "error";
+    }
   });
   document.getElementById("c-priority-set").addEventListener("click", () =>
     action("PATCH", `/campaigns/${view.cid}`, { priority: Number(document.getElementById("c-priority").value) },
