@@ -23,7 +23,17 @@ import xarray as xr
 
 from sweep.plan import make_plan
 from sweep.spec import parse_spec
-from tests.test_service_support import Service, add_token, child_env, tiny_spec, wait_state, wait_units
+from tests.test_service_support import (
+    Service,
+    add_token,
+    child_env,
+    events,
+    tiny_spec,
+    wait_for,
+    wait_state,
+    wait_units,
+)
+from workers import status as st
 
 pytestmark = [pytest.mark.slow]
 
@@ -234,20 +244,221 @@ def test_sweep_fetch_copies_verifies_and_resumes(svc, finished, tmp_path):
 
 
 def test_the_heatmap_endpoint_matches_the_atlas(svc, finished):
+    from sweep import plots
+    from sweep.service.routes_dashboard import expand_cells
+
     cid, path, _ = finished
-    hm = svc.client(svc.alice).get(f"/campaigns/{cid}/heatmap").json()
+    r = svc.client(svc.alice).get(f"/campaigns/{cid}/heatmap", headers={"Accept-Encoding": "gzip"})
+    assert r.headers.get("content-encoding") == "gzip"  # httpx decodes it
+    hm = r.json()
     ds = disk_read(path)
     assert hm["points_drawn"] == int((ds.status.values != 0).sum())
-    for p in hm["panels"]:
+    for p, cells in zip(hm["panels"], expand_cells(hm)):
         sl = ds.sel(branch=p["branch"], gamma=p["gamma"], h=p["h"])
-        for cell in p["cells"]:
+        assert len(cells) == p["points_drawn"] == int((sl.status.values != 0).sum())
+        for cell in cells:
             pt = sl.sel(omega=cell["omega"], c1=cell["c1"])
             v = float(pt.max_re_lambda)
+            assert cell["status"] == {code: name for name, code in st.FLAGS.items()}[int(pt.status)]
             if np.isfinite(v):
-                assert cell["max_re_lambda"] == pytest.approx(v, rel=1e-12, abs=0)
+                assert cell["max_re_lambda"] == pytest.approx(v, rel=5e-7, abs=0)  # 7 significant digits
+                assert cell["power"] == pytest.approx(float(pt.power), rel=5e-7, abs=0)
                 # RdBu_r: blue (b > r) where max Re lambda < 0, red where > 0 (the norm is centred at zero)
                 r, b = int(cell["colour"][1:3], 16), int(cell["colour"][5:7], 16)
                 if abs(v) > 1e-3:
                     assert (b > r) == (v < 0), (cell, v)
             else:
                 assert cell["max_re_lambda"] is None
+        # the grid contour of `sweep plot` (no traced boundaries yet): present where the panel has both classes
+        ok = (sl.status == st.OK).transpose("c1", "omega").values
+        lam = sl.max_re_lambda.transpose("c1", "omega").values
+        stable = plots.stable_mask(np.where(ok, lam, np.nan), p["gamma"], p["h"]) & ok
+        assert bool(p["contour"]) == bool(stable.any() and (ok & ~stable).any()), p["label"]
+        assert p["boundaries"] is None
+
+
+class TamperingProxy:
+    """An HTTP proxy on 127.0.0.1 in front of the service that changes one byte of one key's body.
+
+    ``fix_etag``: also send the ETag of the changed bytes (as a proxy that re-encodes would), so that only
+    the manifest's SHA-256 can tell."""
+
+    def __init__(self, upstream: str, key: str, fix_etag: bool):
+        import hashlib
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        proxy = self
+        self.hits = 0
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_GET(self):
+                headers = {k: v for k, v in self.headers.items() if k.lower() in ("authorization", "accept")}
+                r = httpx.get(upstream + self.path, headers=headers, timeout=60)
+                body, out = r.content, dict(r.headers)
+                if self.path.endswith("/zarr/" + key):
+                    proxy.hits += 1
+                    body = bytes([body[0] ^ 0xFF]) + body[1:]
+                    if fix_etag:
+                        out["etag"] = f'"{hashlib.sha256(body).hexdigest()}"'
+                self.send_response(r.status_code)
+                for k, v in out.items():
+                    if k.lower() not in ("content-length", "content-encoding", "transfer-encoding", "connection"):
+                        self.send_header(k, v)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def test_sweep_fetch_refuses_a_tampered_chunk_installs_nothing_and_resumes(svc, finished, tmp_path):
+    cid, path, _ = finished
+    token_file = tmp_path / "token"
+    token_file.write_text(svc.alice)
+    out = tmp_path / "copy.zarr"
+    files = svc.client(svc.alice).get(f"/campaigns/{cid}/zarr").json()["files"]
+    # the order in which `sweep fetch` copies (chunks first, deepest first, metadata last): a chunk in the middle
+    order = sorted(files, key=lambda f: (f["key"].rsplit("/", 1)[-1] == "zarr.json", -f["key"].count("/"), f["key"]))
+    chunks = [f["key"] for f in order if "/c/" in f["key"]]
+    victim = chunks[len(chunks) // 2]
+    env = child_env(PYTHONPATH=os.getcwd())
+
+    def fetch(server: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "sweep.cli", "fetch", cid, "-o", os.fspath(out), "--server",
+                               server, "--token-file", os.fspath(token_file), "--json"], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=300)
+
+    for fix_etag, says in ((False, "ETag"), (True, "manifest")):
+        proxy = TamperingProxy(svc.url, victim, fix_etag)
+        try:
+            bad = fetch(proxy.url)
+        finally:
+            proxy.close()
+        assert proxy.hits == 1
+        assert bad.returncode == 1, bad.stdout
+        assert victim in bad.stderr and says in bad.stderr and "run again" in bad.stderr, bad.stderr
+        assert not (out / victim).exists()  # not installed
+        assert not list(out.rglob("*.fetching")) and not (out / "zarr.json").exists()  # no store without its chunks
+    kept = sum(1 for p in out.rglob("*") if p.is_file())
+    assert kept >= len(chunks) // 2  # the verified files before it stay
+    good = fetch(svc.url)  # resumed from the service directly: only what is missing
+    assert good.returncode == 0, good.stderr
+    res = json.loads(good.stdout)
+    assert res["skipped"] == kept and res["fetched"] == res["files"] - kept
+    xr.testing.assert_identical(disk_read(os.fspath(out)), disk_read(path))
+    assert (out / victim).read_bytes() == (Path(path) / victim).read_bytes()
+
+
+def _sse(response):
+    """(event, id, data) of a server-sent event stream, one at a time."""
+    event, eid, data = "message", None, ""
+    for line in response.iter_lines():
+        if line.startswith(":"):
+            continue
+        if not line:
+            if data:
+                yield event, eid, json.loads(data)
+            event, eid, data = "message", None, ""
+        elif line.startswith("event:"):
+            event = line[6:].strip()
+        elif line.startswith("id:"):
+            eid = line[3:].strip()
+        elif line.startswith("data:"):
+            data += line[5:].strip()
+
+
+def test_the_list_stream_sends_changes_live_and_resumes_from_last_event_id(svc, finished):
+    cid, _, _ = finished
+    c = svc.client(svc.alice)
+    mine = {x["id"] for x in c.get("/campaigns", params={"limit": 200}).json()["items"]}
+    sse = {"Accept": "text/event-stream"}
+    with svc.client(svc.bob, timeout=httpx.Timeout(30, read=20)) as bob, bob.stream("GET", "/events",
+                                                                                   headers=sse) as r:
+        first = next(_sse(r))
+        assert first[0] == "ids" and not set(first[2]) & mine  # bob sees none of alice's campaigns
+    with svc.client(svc.alice, timeout=httpx.Timeout(30, read=20)) as a, a.stream("GET", "/events", headers=sse) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        events = _sse(r)
+        kind, _, ids = next(events)
+        assert kind == "ids" and set(ids) == mine
+        seen, last_id = {}, None
+        for kind, eid, data in events:  # the snapshot: every campaign once, then the queue
+            if kind == "campaign":
+                seen[data["id"]] = data
+                assert int(eid) >= int(last_id or 0)
+                last_id = eid
+            if kind == "queue":
+                break
+        assert set(seen) == mine
+        assert seen[cid] == c.get(f"/campaigns/{cid}").json()
+        # a change while connected arrives as it happens
+        old = seen[cid]["priority"]
+        assert c.patch(f"/campaigns/{cid}", json={"priority": old + 1}).status_code == 200
+        for kind, eid, data in events:
+            if kind == "campaign" and data["id"] == cid and data["priority"] == old + 1:
+                last_id = eid
+                break
+    # a change while disconnected: the reconnection with Last-Event-ID gets it, and not the whole list again
+    assert c.patch(f"/campaigns/{cid}", json={"priority": old + 2}).status_code == 200
+    with svc.client(svc.alice, timeout=httpx.Timeout(30, read=20)) as a, a.stream(
+            "GET", "/events", headers={**sse, "Last-Event-ID": last_id}) as r:
+        events = _sse(r)
+        assert next(events)[0] == "ids"
+        again = {}
+        for kind, eid, data in events:
+            if kind == "campaign":
+                again[data["id"]] = data
+                assert int(eid) > int(last_id)
+            if kind == "queue":
+                break
+        assert again[cid]["priority"] == old + 2
+    assert c.patch(f"/campaigns/{cid}", json={"priority": old}).status_code == 200
+
+
+def test_boundaries_are_traced_on_the_service_engine_as_sweep_boundaries_traces_them(svc, finished, tmp_path):
+    import shutil
+
+    from sweep import store as st_store
+    from sweep.runner import run_boundaries
+
+    cid, path, _ = finished
+    c = svc.client(svc.alice)
+    before = c.get(f"/campaigns/{cid}/boundaries").json()
+    assert before["state"] == "none" and before["table"] is None
+    assert svc.client(svc.bob).post(f"/campaigns/{cid}/boundaries").status_code == 404
+    copy = tmp_path / "untraced.zarr"
+    shutil.copytree(path, copy)
+    r = c.post(f"/campaigns/{cid}/boundaries")
+    assert r.status_code == 202 and r.json()["state"] in ("tracing", "traced"), r.text
+    done = wait_for(lambda: [e for e in events(c, cid) if e["type"] == "boundaries"
+                             and e["data"]["state"] != "tracing"], bool, timeout=600, interval=0.5)
+    assert done[-1]["data"]["state"] == "traced", done[-1]
+    got = c.get(f"/campaigns/{cid}/boundaries").json()
+    assert got["state"] == "traced" and got["table"] is not None
+    # the same tracing as `sweep boundaries` (the CLI's driver, on a LocalCluster of its own), value for value
+    run_boundaries(copy, workers=1, say=None)
+    want = st_store.open_boundaries(copy)
+    assert want.sizes["point"] == len(got["table"]["points"]["omega"]) > 0
+    for name, col in got["table"]["points"].items():
+        np.testing.assert_allclose(np.array(col, dtype=float), want[name].values.astype(float), rtol=1e-12,
+                                   err_msg=name, equal_nan=True)
+    # the heatmap now draws the traced curves instead of the grid contour, every point of the table
+    hm = c.get(f"/campaigns/{cid}/heatmap").json()
+    assert hm["traced"] and all(p["contour"] == [] for p in hm["panels"])
+    drawn = {(p["branch"], tuple(q)) for p in hm["panels"] for ln in p["boundaries"]["lines"] for q in ln["points"]}
+    table = {(int(b), (float(f"{w:.7g}"), float(f"{c1:.7g}")))
+             for b, w, c1 in zip(want.branch.values, want.omega.values, want.c1.values)}
+    assert drawn == table
+    key = next(f["key"] for f in c.get(f"/campaigns/{cid}/zarr").json()["files"] if f["key"].startswith("boundaries/"))
+    assert "no-cache" in c.get(f"/campaigns/{cid}/zarr/{key}").headers["cache-control"]  # a retrace rewrites it

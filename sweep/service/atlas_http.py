@@ -3,7 +3,9 @@
 :func:`open_remote_atlas` is ``xarray.open_zarr`` on ``{server}/v1/campaigns/{id}/zarr`` with the bearer
 token in the request headers (fsspec's HTTP file system; chunks are fetched when they are computed on).
 :func:`fetch_atlas` copies the store key by key from its manifest (``GET .../zarr``): every file is checked
-against the manifest's SHA-256 and the response's ``ETag`` as it arrives, written to a temporary name and
+against the response's ``ETag`` (the SHA-256 of the server's file) and, for a finished campaign, the
+manifest's SHA-256 as it arrives (a file of a running campaign may have changed since the manifest: the
+metadata's time of the last commit), written to a temporary name and
 renamed into place, so an interrupted copy is resumed by running it again (files already present with the
 right digest are skipped, metadata is written last). Behind ``sweep open ID`` and ``sweep fetch ID -o DIR``.
 """
@@ -108,7 +110,13 @@ def fetch_atlas(cid: str, out: str | os.PathLike, *, server: str | None = None, 
                 etag = r.headers.get("etag", "").strip('"')
                 if digest != etag:
                     raise ServiceError(f"{f['key']}: the bytes received do not match their ETag (sha256 "
-                                       f"{digest[:12]}..., ETag {etag[:12]}...): nothing written for it")
+                                       f"{digest[:12]}..., ETag {etag[:12]}...): nothing written for it; run "
+                                       f"again to resume")
+                if digest != f["sha256"] and manifest.get("complete"):
+                    # a finished atlas never changes: bytes other than the manifest's are not the atlas's
+                    raise ServiceError(f"{f['key']}: the bytes received do not match the manifest's SHA-256 "
+                                       f"(sha256 {digest[:12]}..., manifest {f['sha256'][:12]}...): nothing "
+                                       f"written for it; run again to resume")
                 target.parent.mkdir(parents=True, exist_ok=True)
                 tmp = target.with_name(target.name + ".fetching")
                 tmp.write_bytes(r.content)
