@@ -6,8 +6,13 @@ cell per committed point, the most stable point blue and the most unstable red (
 below-onset points (nu_s = omega - s chi <= 0, eq:nu_s_def) light grey, and the hover text of a cell
 carrying the atlas's numbers. A failed-points fixture (a unit committed as failed, as the driver does
 when a task keeps failing) turns its points mid grey with status ``failed``; a cancelled campaign
-resubmitted from the page's button resumes and reaches 100 %. Screenshots go to the test's tmp directory
-on failure. Without Chromium (or Playwright) the tests skip locally and fail when ``CI=true``.
+resubmitted from the page's button resumes and reaches 100 %. The list follows the per-user event stream
+(a new campaign and its state change appear without a reload and without a single poll; the page
+reconnects with Last-Event-ID when the server closes the stream, and falls back to polling when the stream
+cannot be opened). The traced boundaries (the page's button, traced on the service's engine) are drawn
+with the line styles of `sweep plot`, their points those of the atlas's ``boundaries`` table, and the grid
+contour before them. Screenshots go to the test's tmp directory on failure. Without Chromium (or
+Playwright) the tests skip locally and fail when ``CI=true``.
 """
 
 import contextlib
@@ -60,7 +65,8 @@ def browser():
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
     state = tmp_path_factory.mktemp("dashboard-state")
-    service = Service(state, "--workers", "1", "--max-running", "2")
+    # event streams closed after 8 s: the pages must reconnect (with Last-Event-ID) to follow anything longer
+    service = Service(state, "--workers", "1", "--max-running", "2", env={"SWEEP_SERVE_STREAM_MAX_SECONDS": "8"})
     service.alice = add_token(state, "alice")
     try:
         service.start(timeout=300)
@@ -251,4 +257,90 @@ def test_a_cancelled_campaign_resumed_from_the_page_reaches_100(page, svc):
         total = c.get(f"/campaigns/{cid}").json()["progress"]["points_total"]
         pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {total}")
         assert c.get(f"/campaigns/{cid}").json()["runs"] >= (2 if row["state"] == "cancelled" else 1)
+        assert not pg.errors, pg.errors
+
+
+def test_the_list_follows_the_event_stream_without_polling(page, svc):
+    pg, c = page, svc.client(svc.alice)
+    with shots(pg):
+        requests: list[tuple[str, dict]] = []
+        pg.on("request", lambda r: requests.append((r.url, r.headers)))
+        login(pg, svc)
+        pg.wait_for_selector("#list[data-live='stream']")
+        start = len(requests)
+        cid = c.post("/campaigns", json=tiny_spec(cells=11, c1={"start": 0.2, "stop": 0.7, "num": 4})).json()["id"]
+        pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"]')  # a new campaign appears
+        assert c.post(f"/campaigns/{cid}/cancel").status_code == 202
+        row = wait_state(c, cid, ["cancelled", "succeeded"], timeout=900)
+        state = row["state"]
+        pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"][data-state="{state}"]')  # and its state changes
+        assert pg.inner_text(f'#campaigns tr[data-id="{cid}"] td.points').startswith(
+            f"{row['progress']['points_done']}/{row['progress']['points_total']}")
+        # the server closes a stream after 8 s: the page has reconnected, from where it was
+        pg.wait_for_function("() => +document.getElementById('list').dataset.connections >= 2", timeout=120_000)
+        later = requests[start:]
+        polls = [u for u, _ in later if re.search(r"/v1/(campaigns(\?|$)|queue)", u)]
+        assert polls == [], polls
+        streams = [h for u, h in later if u.endswith("/v1/events")]
+        assert len(streams) >= 1 and any(h.get("last-event-id", "").isdigit() for h in streams), streams
+        assert pg.evaluate("document.getElementById('list').dataset.live") == "stream"
+        # no stream (a proxy that cannot pass one): the list falls back to polling, and still shows the campaigns
+        pg.route("**/v1/events", lambda route: route.abort())
+        pg.reload()
+        pg.wait_for_selector("#list[data-live='poll']", timeout=60_000)
+        pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"][data-state="{state}"]')
+        assert not pg.errors, pg.errors
+
+
+@pytest.mark.timeout(1800)  # a campaign and its tracing: on a loaded 2-core machine more than the default 600 s
+def test_traced_boundaries_are_drawn_as_the_boundaries_table_with_the_styles_of_sweep_plot(page, svc):
+    from sweep import store as st_store
+    from workers import boundaries as wb
+
+    pg, c = page, svc.client(svc.alice)
+    with shots(pg):
+        cid = c.post("/campaigns", json=tiny_spec(cells=10)).json()["id"]
+        login(pg, svc)
+        pg.goto(f"{svc.url}/ui#/c/{cid}")
+        wait_done(pg, cid)
+        hm = c.get(f"/campaigns/{cid}/heatmap").json()
+        contours = sum(len(p["contour"]) for p in hm["panels"])
+        assert contours > 0 and not hm["traced"]  # the s = -1 panel has stable and unstable points
+        pg.wait_for_function(f"() => document.querySelectorAll('polyline.contour').length === {contours}")
+        pg.click("#c-trace")
+        pg.wait_for_selector("#panels[data-traced='1']", timeout=900_000)
+        assert pg.locator("polyline.contour").count() == 0  # the traced curves replace the grid contour
+        table = st_store.open_boundaries(c.get(f"/campaigns/{cid}/atlas").json()["path"])
+        assert table is not None and table.sizes["point"] > 0
+        drawn = pg.eval_on_selector_all("polyline.boundary", "ls => ls.map(l => ({branch: +l.ownerSVGElement.dataset"
+                                        ".branch, kind: l.dataset.kind, type: l.dataset.type, data: l.dataset.points,"
+                                        " pix: l.getAttribute('points'), dash: l.getAttribute('stroke-dasharray'), "
+                                        "stroke: l.getAttribute('stroke'), width: l.getAttribute('stroke-width'), "
+                                        "left: +l.ownerSVGElement.dataset.left, top: +l.ownerSVGElement.dataset.top, "
+                                        "cw: +l.ownerSVGElement.dataset.cw, ch: +l.ownerSVGElement.dataset.ch}))")
+        assert drawn
+        axes = {p["branch"]: (np.array(p["omega"]), np.array(p["c1"])) for p in hm["panels"]}
+        seen = set()
+        for line in drawn:
+            data = np.array([[float(v) for v in q.split(",")] for q in line["data"].split()])
+            pix = np.array([[float(v) for v in q.split(",")] for q in line["pix"].split()])
+            seen |= {(line["branch"], w, c1) for w, c1 in data.tolist()}
+            # the pixels are the points: back through the panel's axes (cell centres at the grid values)
+            omega, c1 = axes[line["branch"]]
+            jx = (pix[:, 0] - line["left"]) / line["cw"] - 0.5
+            iy = len(c1) - 0.5 - (pix[:, 1] - line["top"]) / line["ch"]
+            np.testing.assert_allclose(np.interp(jx, np.arange(len(omega)), omega), data[:, 0],
+                                       atol=0.006 / line["cw"] * np.diff(omega).max())
+            np.testing.assert_allclose(np.interp(iy, np.arange(len(c1)), c1), data[:, 1],
+                                       atol=0.006 / line["ch"] * np.diff(c1).max())
+            # `sweep plot`'s styles: solid exponential, dash-dotted oscillatory (dashes scaled by the width)
+            style = {"exponential": None, "oscillatory": "6.5,1.95,1.3,1.95"}
+            if line["kind"] == "stability":
+                assert line["dash"] == style[line["type"]] and line["stroke"] == "#000000" and line["width"] == "1.3"
+        # every point of the table is drawn, to the page's display precision (7 significant digits)
+        want = {(int(b), float(f"{w:.7g}"), float(f"{c1:.7g}"))
+                for b, w, c1 in zip(table.branch.values, table.omega.values, table.c1.values)}
+        assert seen == want
+        for flag, selector in (("type_change", "circle.codim2-type_change"), ("band_edge", "rect.codim2-band_edge")):
+            assert pg.locator(selector).count() == int((table.flag.values == wb.FLAGS[flag]).sum()), flag
         assert not pg.errors, pg.errors
