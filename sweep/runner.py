@@ -119,8 +119,9 @@ class Campaign:
     """One campaign on one store: prepare (lock, template, scan), run on a client, close."""
 
     def __init__(self, spec: CampaignSpec, *, retry_failed: bool = False, progress: bool = True,
-                 say: Callable[[str], None] | None = _say, break_lock: bool = False):
+                 say: Callable[[str], None] | None = _say, break_lock: bool = False, extend: bool = False):
         self.spec = spec
+        self.extend = extend  # grow the atlas in the store to this spec first (sweep.extend), under the lock
         self.plan: Plan = make_plan(spec)
         self.path = st_store.store_path(spec.run.store)  # a Path (local store) or a URL string
         self.loc = location(self.path)
@@ -153,6 +154,10 @@ class Campaign:
             removed = st_store.remove_partials(self.path)
             if removed:
                 self.say(f"removed {removed} partial chunk file(s) left by killed writers")
+            if self.extend:
+                from sweep.extend import relayout
+
+                relayout(self.path, self.spec, self.say)
             created = st_store.create_or_open(self.spec, self.path, self.plan)
             scan = st_store.scan(self.plan, self.path)
             for unit in scan.torn:
@@ -495,7 +500,7 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
                  dashboard_address: str | None = ":8787", say: Callable[[str], None] | None = _say,
                  cluster_config: dict[str, Any] | str | os.PathLike | None = None,
                  tls_config: dict[str, Any] | str | os.PathLike | None = None,
-                 break_lock: bool = False) -> CampaignResult:
+                 break_lock: bool = False, extend: bool = False) -> CampaignResult:
     """Create or continue the atlas of a spec and compute every pending unit. Returns the campaign's figures.
 
     ``client``: an existing (synchronous) distributed Client; ``scheduler``: the address of a running
@@ -503,6 +508,7 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
     config (:mod:`sweep.deploy`, e.g. ``deploy/slurm/cluster.yaml``) whose cluster is started here and
     closed at the end; otherwise an embedded LocalCluster of ``workers`` processes (default: one per
     core). ``break_lock``: replace a lock held by a run on another host (see :class:`sweep.store.StoreLock`).
+    ``extend``: the store may hold the atlas of a spec that ``spec`` grows: grow it first (:mod:`sweep.extend`).
     Ctrl-C stops cleanly: the units in flight are cancelled, the lock released; resume continues.
     """
     from sweep import deploy
@@ -524,7 +530,7 @@ def run_campaign(spec_or_path, *, workers: int | None = None, scheduler: str | N
         own_client = client = _connect(scheduler, tls_config=tls_config)
     try:
         campaign = Campaign(spec, retry_failed=retry_failed, progress=progress, say=say,
-                            break_lock=break_lock).prepare()
+                            break_lock=break_lock, extend=extend).prepare()
     except BaseException:
         if own_client is not None:
             with contextlib.suppress(Exception):

@@ -60,6 +60,7 @@ __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "Store
 
 LOCK_NAME = ".sweep-lock.json"
 PROGRESS_NAME = ".sweep-progress.json"
+EXTEND_JOURNAL_NAME = ".sweep-extend.json"  # an extension under way (sweep.extend)
 
 
 def _variables() -> dict[str, str]:
@@ -271,10 +272,13 @@ def create_or_open(spec: CampaignSpec, path, plan: Plan | None = None) -> bool:
     """
     plan = plan or make_plan(spec)
     loc = location(path)
+    if loc.exists(EXTEND_JOURNAL_NAME):
+        raise StoreError(f"{loc.url!r}: an extension of this atlas was interrupted; `sweep extend {loc.url}` "
+                         f"finishes it")
     if _template_complete(loc):
         check_spec(loc, spec)
         return False
-    ours = {LOCK_NAME, PROGRESS_NAME}
+    ours = {LOCK_NAME, PROGRESS_NAME, EXTEND_JOURNAL_NAME}
     if loc.exists("zarr.json"):
         try:
             attrs = read_attrs(loc)

@@ -351,7 +351,9 @@ def create_app(config: ServiceConfig) -> FastAPI:
                      "application/toml": {"schema": {"type": "string"}, "example": _EXAMPLE_TOML}}}})
     async def submit(request: Request, response: Response, user: UserDep,
                      priority: Annotated[int, Query(ge=-100, le=100, description="higher starts first, per user")] = 0,
-                     idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> m.Campaign:
+                     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+                     grows: Annotated[str | None, Query(max_length=64, description="a campaign of yours whose atlas "
+                                      "this spec grows (docs/extend.md)")] = None) -> m.Campaign:
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > config.max_body_bytes:
             raise ProblemError(413, "Content too large", f"the body is {length} bytes; the limit is "
@@ -405,6 +407,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         h = spec_hash(spec)
         store = config.atlas_dir / f"{h}.zarr"
         spec = spec.with_store(os.fspath(store))
+        if grows is not None:  # the grown spec's atlas made from the parent's (hard links), then grown in place
+            await _grow(visible(grows, user), spec, store)
         cid = "c_" + secrets.token_hex(6)
         # from the idempotency check above to the insert there is no await: one step of the event loop, so
         # concurrent submissions cannot interleave (and the transaction guards against other processes)
@@ -435,6 +439,18 @@ def create_app(config: ServiceConfig) -> FastAPI:
         dispatcher().notify()
         response.headers["Location"] = f"{API_PREFIX}/campaigns/{cid}"
         return campaign_model(db().campaign(cid))
+
+    async def _grow(parent: dict[str, Any], spec: CampaignSpec, store: Path) -> None:
+        from sweep.errors import InputError, StoreError
+        from sweep.service.grow import grow_atlas
+
+        try:
+            await asyncio.to_thread(grow_atlas, parent, spec, store, db())
+        except InputError as exc:
+            raise ProblemError(422, "Not a growth of the atlas", str(exc), kind="not-a-growth",
+                               errors=[{"field": "grows", "message": str(exc)}]) from None
+        except StoreError as exc:
+            raise ProblemError(409, "Conflict", str(exc), kind="atlas-busy") from None
 
     def _idempotent_replay(user: User, key: str | None, key_hash: str) -> dict[str, Any] | None:
         if key is None:

@@ -81,7 +81,7 @@ async def drive(spec: CampaignSpec, path: Path, client, *, stop: asyncio.Event, 
     ``on_unit(result, counts)`` is called after each committed unit, in order; it may be a coroutine
     function (awaited before the next unit is handled)."""
     campaign = Campaign(spec.with_store(os.fspath(path)), retry_failed=retry_failed, progress=False,
-                        say=lambda msg: log.info("%s: %s", path.name, msg))
+                        say=lambda msg: log.info("%s: %s", path.name, msg), extend=True)  # grows=: docs/extend.md
     # transient errors (no file descriptor left for a moment, ...) are retried here; the dispatcher retries a
     # run that still ends in one, and fails a campaign only for an error of the atlas itself
     await asyncio.to_thread(st_store.retry_transient, campaign.prepare)
