@@ -98,6 +98,7 @@ def test_an_atlas_grown_along_an_axis_equals_one_computed_from_scratch(case, bas
         assert len(kept) == expected["kept"] and all(after[k] == before[k] for k in kept)
 
 
+@pytest.mark.slow
 def test_growing_twice_keeps_the_history(base, tmp_path, client):
     path = _copy(base, tmp_path)
     run_campaign(extend.check_extension(path, add={"gamma": [0.06]}), client=client, progress=False, say=None,

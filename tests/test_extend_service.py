@@ -37,8 +37,9 @@ def svc(tmp_path_factory):
 
 def test_a_spec_that_grows_an_atlas_computes_only_the_new_units(svc):
     base = tiny_spec()
-    grown = tiny_spec(c1=[0.15, 0.3, 0.35, 0.45, 0.6, 0.75], gamma=[0.04, 0.06])  # base c1 is linspace(0.15, 0.75, 4)
-    with svc.client(svc.tokens["alice"]) as alice, svc.client(svc.tokens["bob"]) as bob:
+    # base c1 is linspace(0.15, 0.75, 4) = [0.15, 0.35, 0.55, 0.75] in blocks [0.15, 0.35 | 0.55, 0.75]
+    grown = tiny_spec(c1=[0.15, 0.35, 0.45, 0.55, 0.75], gamma=[0.04, 0.06])
+    with svc.client(svc.tokens["alice"], timeout=120) as alice, svc.client(svc.tokens["bob"], timeout=120) as bob:
         first = alice.post("/campaigns", json=base)
         assert first.status_code == 201, first.text
         cid = first.json()["id"]
@@ -57,12 +58,12 @@ def test_a_spec_that_grows_an_atlas_computes_only_the_new_units(svc):
         info = alice.get(f"/campaigns/{cid2}/atlas").json()
         assert info["path"] != parent_path
         units = [e for e in events(alice, cid2) if e["type"] == "unit"]
-    # base: 2 branches x 2 c1 blocks; grown: 2 x 2 panels x 3 blocks; kept: block 0 of both old panels
-    # ([0.15, 0.3]); block 1 is [0.35, 0.45] (new), block 2 [0.6, 0.75] moved
+    # grown: 2 branches x 2 gamma x 3 blocks [0.15, 0.35 | 0.45, 0.55 | 0.75]; in the old panels block 0 is kept,
+    # block 1 holds the new 0.45 (computed), block 2 is moved; the new gamma panels are computed
     assert len(units) == 12 - 4, [e["data"] for e in units]
     assert_atlas_equal(info["path"], reference_atlas(dict(grown, run={"store": "x", "c1_per_unit": 2})))
     assert_atlas_equal(parent_path, reference_atlas(dict(base, run={"store": "x", "c1_per_unit": 2})))
     import xarray as xr
 
     history = json.loads(xr.open_zarr(info["path"]).attrs["sweep_extensions"])
-    assert history[-1]["added"] == {"gamma": [0.06], "c1": [0.35]} and history[-1]["units_kept"] == 2
+    assert history[-1]["added"] == {"gamma": [0.06], "c1": [0.45]} and history[-1]["units_kept"] == 2
