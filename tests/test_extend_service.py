@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from tests.test_service_support import (
@@ -38,7 +39,8 @@ def svc(tmp_path_factory):
 def test_a_spec_that_grows_an_atlas_computes_only_the_new_units(svc):
     base = tiny_spec()
     # base c1 is linspace(0.15, 0.75, 4) = [0.15, 0.35, 0.55, 0.75] in blocks [0.15, 0.35 | 0.55, 0.75]
-    grown = tiny_spec(c1=[0.15, 0.35, 0.45, 0.55, 0.75], gamma=[0.04, 0.06])
+    c1 = np.linspace(0.15, 0.75, 4).tolist()  # the exact floats of the base axis (0.55 is 0.5499999999999999)
+    grown = tiny_spec(c1=sorted(c1 + [0.45]), gamma=[0.04, 0.06])
     with svc.client(svc.tokens["alice"], timeout=120) as alice, svc.client(svc.tokens["bob"], timeout=120) as bob:
         first = alice.post("/campaigns", json=base)
         assert first.status_code == 201, first.text
