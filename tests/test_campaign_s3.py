@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -22,7 +23,6 @@ import pytest
 from tests.conftest import (
     advance_until,
     child_env,
-    free_port,
     importorskip_unless_ci,
     kill_tree,
     run_sweep,
@@ -49,11 +49,21 @@ def long_spec(store) -> dict:
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
-    """moto's S3 server on a free port of 127.0.0.1, a bucket, and its settings in os.environ (children inherit)."""
-    port = free_port()
-    log = open(tmp_path_factory.mktemp("moto") / "moto.log", "w")
-    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+    """moto's S3 server on 127.0.0.1, a bucket, and its settings in os.environ (children inherit).
+
+    The server binds port 0 and the port it got is read from its log (werkzeug's "Running on http://HOST:PORT"):
+    no probe-then-bind race with other processes."""
+    log_path = tmp_path_factory.mktemp("moto") / "moto.log"
+    log = open(log_path, "w")
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", "0"],
                               stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def bound():
+        found = re.search(r"Running on http://127\.0\.0\.1:(\d+)", log_path.read_text())
+        return found.group(1) if found else server.poll() is not None  # dead: stop waiting, fail below
+
+    port = wait_for(bound, timeout=60, interval=0.1, what="moto server's port")
+    assert server.poll() is None, f"moto server did not start:\n{log_path.read_text()}"
     endpoint = f"http://127.0.0.1:{port}"
 
     def up():

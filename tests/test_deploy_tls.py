@@ -5,7 +5,6 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -14,17 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import importorskip_unless_ci
+from tests.conftest import _scheduler_address, importorskip_unless_ci, wait_for
 
 pytestmark = [pytest.mark.cluster]
 
 crypto = importorskip_unless_ci("cryptography")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _make_certs(folder: Path) -> dict[str, Path]:
@@ -95,11 +88,16 @@ def tls_cluster(tmp_path):
     certs = _make_certs(tmp_path)
     conf = _tls_config(tmp_path, certs)
     env = {**os.environ, "DASK_CONFIG": str(conf), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    port = _free_port()
-    address = f"tls://127.0.0.1:{port}"
+    # the scheduler binds port 0 and writes the address it got into its scheduler file: no probe-then-bind race
+    sched_file = tmp_path / "scheduler.json"
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls",
-                               "--host", "127.0.0.1", "--port", str(port), "--dashboard-address", ":0"],
+                               "--host", "127.0.0.1", "--port", "0", "--dashboard-address", ":0",
+                               "--scheduler-file", str(sched_file)],
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    address = wait_for(lambda: _scheduler_address(sched_file) or procs[0].poll() is not None, timeout=60,
+                       what="the TLS scheduler's address")
+    assert procs[0].poll() is None, "the TLS scheduler exited"
+    assert address.startswith("tls://127.0.0.1:"), address
     procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
                                    "--host", "127.0.0.1", "--no-dashboard"],
                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
