@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "sweep.cli_plot",       # plot, paper
     "sweep.cli_serve",      # serve, submit, campaigns, watch, cancel
     "sweep.cli_boundaries", # boundaries
+    "sweep.cli_validation", # validate
 ]
 
 

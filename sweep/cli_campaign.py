@@ -61,6 +61,8 @@ def register(subparsers) -> None:
                    help="stability tolerance on max Re lambda on the reference lattice "
                         "(default: the atlas's, 1e-6, with its verdict; another value ignores the verdict)")
     p.add_argument("--json", action="store_true", help="print JSON records")
+    p.add_argument("--validation", action="store_true",
+                   help="the confusion matrix of the atlas's validation in the chain (`sweep validate`)")
     p.set_defaults(func=_show)
 
     p = subparsers.add_parser("verify", help="check every committed unit's chunks; --repair uncommits bad units")
@@ -226,6 +228,10 @@ def _show(args) -> int:
     from sweep.store import read_spec
 
     read_spec(path)  # a sweep atlas
+    if getattr(args, "validation", False):
+        from sweep.cli_validation import show_validation
+
+        return show_validation(path, as_json=args.json)
     import sweep
 
     ds = sweep.open_atlas(path)

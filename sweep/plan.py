@@ -18,7 +18,7 @@ from sweep.spec import CampaignSpec, spec_hash
 from workers import status as st
 
 __all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "PENDING", "DONE", "FAILED",
-           "PanelUnit", "panel_units", "traceable_panels", "panel_key"]
+           "PanelUnit", "panel_units", "traceable_panels", "panel_key", "ValidationUnit", "validation_key"]
 
 DIMS = ("branch", "gamma", "h", "c1", "omega")
 
@@ -176,3 +176,29 @@ def pending_units(plan: Plan, states: np.ndarray, *, retry_failed: bool = False)
     if retry_failed:
         todo |= states == FAILED
     return [plan.unit(index) for index in zip(*np.nonzero(todo))]
+
+
+@dataclass(frozen=True)
+class ValidationUnit:
+    """A validation unit: one sample point of the atlas run in the Klein–Gordon chain at one eps.
+
+    ``index`` is (sample, eps index) in the ``validation`` group (:mod:`sweep.validation`); its result is that
+    group's (sample, eps) region, committed by ``chain_verdict``.
+    """
+
+    index: tuple[int, int]
+    branch: int
+    gamma: float
+    h: float
+    c1: float
+    omega: float
+    eps: float
+
+    @property
+    def name(self) -> str:
+        return f"s{self.index[0]}-e{self.index[1]}"
+
+
+def validation_key(options_hash: str, unit: ValidationUnit) -> str:
+    """The deterministic dask task key of a validation unit (same options and unit -> same key)."""
+    return f"sweep-validation-{options_hash[:12]}-{unit.name}"

@@ -759,3 +759,154 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
 
 
 __all__ += ["run_boundary_unit", "run_boundaries", "BoundaryResult"]
+
+
+# ---------------------------------------------------------------- validation in the chain: a third kind of unit
+def run_validation_unit(store: str, unit, options: dict[str, Any], run_id: str | None) -> dict[str, Any]:
+    """The dask task of a :class:`sweep.plan.ValidationUnit`: run the point in the chain, commit its region."""
+    from sweep import validation as val
+
+    result = val.compute_unit(unit, options)
+    st_store.write_validation_unit(store, unit, val.unit_arrays(result), run_id)
+    return {"unit": unit.name, "chain_verdict": int(result["chain_verdict"]),
+            "compute_seconds": float(result["compute_seconds"]), "cpu_seconds": float(result["cpu_seconds"])}
+
+
+@dataclass
+class ValidationResult:
+    store: str
+    options_hash: str
+    units_total: int
+    units_already_done: int
+    units_computed: int = 0
+    units_failed: int = 0
+    compute_seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    threads: int = 0
+    interrupted: bool = False
+
+
+def run_validation(store: str | os.PathLike, *, size: int, seed: int = 0, eps=(0.02,), T: float = 100.0,
+                   amplitude: float = 1e-3, series: int = 201, replace: bool = False, retry_failed: bool = False,
+                   workers: int | None = None, scheduler: str | None = None, client=None,
+                   say: Callable[[str], None] | None = _say, dashboard_address: str | None = ":0",
+                   stop=None) -> ValidationResult:
+    """Sample the atlas by (branch, verdict), run every (sample, eps) in the Klein–Gordon chain as dask tasks.
+
+    The same engine as the units: the store lock, deterministic task keys, a commit per unit (its
+    ``chain_verdict`` chunk, written last), so a killed validation resumes with the units not yet committed and
+    gives the same table. Another sample or criterion on a validated atlas is refused, naming the options that
+    differ, unless ``replace``. ``retry_failed``: run the units committed as failed again.
+    """
+    from distributed import as_completed
+
+    from sweep import validation as val
+    from sweep.plan import ValidationUnit, validation_key
+
+    say = say or (lambda msg: None)
+    checked = val.check_options(size=size, seed=seed, eps=eps, T=T, amplitude=amplitude, series=series)
+    path = st_store.store_path(store)
+    loc = location(path)
+    if not loc.exists("zarr.json"):
+        raise InputError(f"`store`: no atlas at {os.fspath(path)!r}")
+    attrs = st_store.read_attrs(path)
+    if "sweep_spec" not in attrs:
+        raise InputError(f"`store`: {os.fspath(path)!r} is not a sweep atlas")
+    ds = st_store.open_dataset(path)
+    if "verdict" not in ds.data_vars:
+        raise InputError(f"`store`: the atlas {os.fspath(path)!r} has no `verdict` variable (written before the "
+                         f"verdict existed); the sample is stratified by it")
+    if val.committed_points(ds) == 0:
+        raise InputError(f"`store`: the atlas {os.fspath(path)!r} has no point with a state and a verdict yet")
+    options = val.options_doc(checked, attrs)
+    ohash = val.options_hash(options)
+    existing = st_store.validation_attrs(path)
+    complete = existing is not None and existing.get(val.TEMPLATE_ATTR) == "complete"
+    if complete and existing.get("options_hash") != ohash and not replace:
+        diffs = val.options_diff(json.loads(existing.get("options", "{}")), options)
+        raise InputError(f"`store`: {os.fspath(path)!r} holds a validation with other options ({'; '.join(diffs[:4])}); "
+                         f"rerun with the same options to continue it, or `--replace` to start another")
+    own_client = cluster = None
+    if client is None and scheduler is not None:
+        own_client = client = _connect(scheduler)
+    lock = st_store.StoreLock(path)
+    try:
+        lock.acquire()
+        if lock.notice:
+            say(lock.notice)
+        removed = st_store.remove_partials(path)
+        if removed:
+            say(f"removed {removed} partial chunk file(s) left by killed writers")
+        if not complete or existing.get("options_hash") != ohash:
+            st_store.create_validation(path, val.template(ds, options))
+            say(f"validation: created group {st_store.VALIDATION_GROUP!r} ({ohash})")
+        table = st_store.open_validation(path)
+        states = st_store.validation_states(path)
+        n, k = states.shape
+        units = [ValidationUnit((i, j), int(table["branch"].values[i]), float(table["gamma"].values[i]),
+                                float(table["h"].values[i]), float(table["c1"].values[i]),
+                                float(table["omega"].values[i]), float(table["eps"].values[j]))
+                 for i, j in np.ndindex(n, k)]
+        todo = states == 0
+        if retry_failed:
+            todo |= states == val.wv.FAILED
+        pending = [u for u in units if todo[u.index]]
+        result = ValidationResult(os.fspath(path), ohash, len(units), len(units) - len(pending))
+        say(f"validation: {n} sample points x {k} eps = {len(units)} units; {result.units_already_done} done, "
+            f"{len(pending)} to run (T = {checked['T']:g}, eps = {', '.join(f'{e:g}' for e in checked['eps'])})")
+        if pending:
+            if client is None:
+                from distributed import Client
+
+                cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
+                own_client = client = Client(cluster)
+            result.threads = sum(client.nthreads().values())
+            t0 = time.perf_counter()
+            futures, submitted = {}, []
+            for i, u in enumerate(pending):  # in sample order (the priority): a resumed run is predictable
+                fut = client.submit(run_validation_unit, loc.for_workers(), u, options, lock.run_id,
+                                    key=f"{validation_key(ohash, u)}-{lock.run_id[:8]}", pure=False,
+                                    priority=len(pending) - i)
+                futures[fut.key] = u
+                submitted.append(fut)
+            try:
+                for fut in as_completed(submitted):
+                    u = futures[fut.key]
+                    if fut.status == "finished":
+                        s = fut.result()
+                        result.units_computed += 1
+                        result.compute_seconds += s["compute_seconds"]
+                        result.cpu_seconds += s["cpu_seconds"]
+                    else:
+                        exc = _exception(fut)
+                        say(f"validation unit {u.name} (branch={u.branch}, omega={u.omega:g}, c1={u.c1:g}, "
+                            f"eps={u.eps:g}) failed: {_one_line(exc or fut.status)}; committed as failed")
+                        if not isinstance(exc, st_store.StaleRunError):
+                            st_store.write_validation_unit(path, u, val.failed_arrays(options["series"]), lock.run_id)
+                        result.units_failed += 1
+                    fut.release()
+                    if _stopped(stop):
+                        break
+            except KeyboardInterrupt:
+                result.interrupted = True
+                with contextlib.suppress(Exception):
+                    client.cancel(submitted)
+                raise
+            finally:
+                result.wall_seconds = time.perf_counter() - t0
+            say(f"validation: {result.units_computed} units run, {result.units_failed} failed in "
+                f"{result.wall_seconds:.1f} s on {result.threads} threads; "
+                f"xarray.open_zarr({os.fspath(path)!r}, group={st_store.VALIDATION_GROUP!r})")
+        return result
+    finally:
+        lock.release()
+        if own_client is not None:
+            with contextlib.suppress(Exception):
+                own_client.close(timeout=10)
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=10)
+
+
+__all__ += ["run_validation_unit", "run_validation", "ValidationResult"]

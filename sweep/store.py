@@ -872,3 +872,93 @@ def open_boundaries(path):
 
 __all__ += ["BOUNDARIES_GROUP", "BOUNDARY_PANELS_GROUP", "write_boundary_panel", "boundary_panels_done",
             "read_boundary_panel", "write_boundaries", "open_boundaries"]
+
+
+# ---------------------------------------------------------------- the validation group (the validation units)
+VALIDATION_GROUP = "validation"  # xarray.open_zarr(store, group="validation"): one (sample, eps) chunk per unit
+
+
+def validation_attrs(path) -> dict[str, Any] | None:
+    """The ``validation`` group's attributes, or None if the atlas has none (or only a cut-short template)."""
+    import zarr
+
+    loc = location(path)
+    if not loc.exists(f"{VALIDATION_GROUP}/zarr.json"):
+        return None
+    try:
+        group = zarr.open_group(loc.zarr_store(read_only=True), path=VALIDATION_GROUP, mode="r",
+                                use_consolidated=False)
+    except Exception:  # noqa: BLE001 - an unreadable group is a cut-short template
+        return None
+    return dict(group.attrs)
+
+
+def create_validation(path, table) -> None:
+    """Write the group's template (``sweep.validation.template``; driver only, under the lock), its commit last."""
+    import zarr
+
+    from sweep.validation import TEMPLATE_ATTR
+
+    loc = location(path)
+    ctx = _quiet_zarr()
+    try:
+        table.to_zarr(loc.zarr_store(), group=VALIDATION_GROUP, mode="w", compute=False, zarr_format=3,
+                      consolidated=False, write_empty_chunks=True)
+        store = loc.zarr_store()
+        zarr.open_group(store, path=VALIDATION_GROUP, mode="r+").attrs[TEMPLATE_ATTR] = "complete"
+        zarr.consolidate_metadata(store, path=VALIDATION_GROUP)
+        zarr.consolidate_metadata(store)  # the root's too: xarray finds the group through it
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def validation_states(path) -> np.ndarray:
+    """``chain_verdict`` of every (sample, eps): 0 where the unit is not committed (an undecodable chunk is 0)."""
+    from sweep.validation import COMMIT
+
+    arr = _open_array(path, f"{VALIDATION_GROUP}/{COMMIT}")
+    try:
+        return np.asarray(arr[...])
+    except Exception:  # noqa: BLE001 - a chunk that does not decode: read unit by unit
+        out = np.zeros(arr.shape, dtype=np.int8)
+        for i, j in np.ndindex(*arr.shape):
+            with contextlib.suppress(Exception):
+                out[i, j] = arr[i, j]
+        return out
+
+
+def write_validation_unit(path, unit, arrays: dict[str, np.ndarray], run_id: str | None = None) -> None:
+    """Write one validation unit's region (``sweep.validation.unit_arrays``): the figures first, the commit last."""
+    import zarr
+
+    from sweep.validation import COMMIT
+
+    loc = location(path)
+    if not zarr.config.get("array.write_empty_chunks"):
+        zarr.config.set({"array.write_empty_chunks": True})
+    group = zarr.open_group(loc.zarr_store(), path=VALIDATION_GROUP, mode="r+", use_consolidated=True)
+    i, j = unit.index
+    _check_lock(loc, run_id, unit)
+    for name, values in arrays.items():
+        if name != COMMIT:
+            group[name][i: i + 1, j: j + 1] = values
+    _check_lock(loc, run_id, unit)
+    group[COMMIT][i: i + 1, j: j + 1] = arrays[COMMIT]
+
+
+def open_validation(path):
+    """The ``validation`` group as an ``xarray.Dataset`` (loaded), or None if the atlas was never validated."""
+    import xarray as xr
+
+    loc = location(path)
+    if validation_attrs(loc) is None:
+        return None
+    ctx = _quiet_zarr()
+    try:
+        return xr.open_zarr(loc.zarr_store(read_only=True), group=VALIDATION_GROUP, consolidated=True).load()
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+__all__ += ["VALIDATION_GROUP", "validation_attrs", "create_validation", "validation_states", "write_validation_unit",
+            "open_validation"]
