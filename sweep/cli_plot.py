@@ -6,6 +6,7 @@
     sweep plot atlas.zarr --kind chart -o chart.png                 # stability classes over (nu, c1)
     sweep plot atlas.zarr --kind state --omega 0.37 --c1 0.6 --branch 1 --gamma 0.04 --h 0.05 -o fig4b.png
     sweep plot run.nc -o fig6.png                                   # a `sweep simulate --out` dataset
+    sweep plot atlas.zarr --kind validation --branch -1 --h 0.05 -o val.png   # `sweep validate`'s sample
     sweep paper OUTDIR [--quick] [--workers N | --scheduler ADDRESS]
 
 A dimension of the atlas with a single value may be left out; a value that is not in the atlas exits with
@@ -23,7 +24,7 @@ from sweep.validate import int_arg as _int
 
 __all__ = ["register", "run_plot", "run_paper", "KINDS"]
 
-KINDS = ("heatmap", "branches", "power", "chart", "state", "spacetime")
+KINDS = ("heatmap", "branches", "power", "chart", "state", "spacetime", "validation")
 
 
 def register(subparsers) -> None:
@@ -128,6 +129,15 @@ def make_plot(ds, kind: str | None, args) -> object:
         branches = [int(b) for b in ds.branch.values]
         fig, _ = plots.heatmap_figure([(ds, dict(sel, branch=b)) for b in branches], tol=tol, x=args.x,
                                       scale=args.scale, boundaries=None if traced is None else [traced] * len(branches))
+        return fig
+    if kind == "validation":
+        from sweep import store as st_store
+        from sweep.plot_validation import validation_figure
+
+        val = st_store.open_validation(st_store.store_path(args.store))
+        if val is None:
+            raise InputError(f"`store`: {args.store!r} has no validation (run `sweep validate {args.store}`)")
+        fig, _ = validation_figure(ds, val, tol=tol, scale=args.scale, **sel)
         return fig
     if kind == "power":
         fig, _ = plots.power_figure([(ds, dict(sel, c1=args.c1))], tol=tol)

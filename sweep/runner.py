@@ -825,8 +825,9 @@ def run_validation(store: str | os.PathLike, *, size: int, seed: int = 0, eps=(0
     complete = existing is not None and existing.get(val.TEMPLATE_ATTR) == "complete"
     if complete and existing.get("options_hash") != ohash and not replace:
         diffs = val.options_diff(json.loads(existing.get("options", "{}")), options)
-        raise InputError(f"`store`: {os.fspath(path)!r} holds a validation with other options ({'; '.join(diffs[:4])}); "
-                         f"rerun with the same options to continue it, or `--replace` to start another")
+        raise InputError(f"`store`: {os.fspath(path)!r} holds a validation with other options "
+                         f"({'; '.join(diffs[:4])}); rerun with the same options to continue it, "
+                         f"or `--replace` to start another")
     own_client = cluster = None
     if client is None and scheduler is not None:
         own_client = client = _connect(scheduler)

@@ -74,7 +74,8 @@ def options_doc(checked: dict[str, Any], atlas_attrs: dict[str, Any]) -> dict[st
     criterion's constants. Its hash names the validation campaign."""
     return {**checked,
             "atlas_spec_hash": atlas_attrs.get("sweep_spec_hash"),
-            "lattice": {"cells": int(atlas_attrs.get("lattice_cells", 50)), "c2": float(atlas_attrs.get("lattice_c2", 1.0)),
+            "lattice": {"cells": int(atlas_attrs.get("lattice_cells", 50)),
+                        "c2": float(atlas_attrs.get("lattice_c2", 1.0)),
                         "boundary": str(atlas_attrs.get("lattice_boundary", "paper")),
                         "tol": float(atlas_attrs.get("solver_tol", 1e-10)),
                         "max_iter": int(atlas_attrs.get("solver_max_iter", 30))},
@@ -254,7 +255,8 @@ def confusion(val) -> Any:
                     counts[i, j, r, c] = int(np.sum(cv[sel, j] == ccode))
     return xr.DataArray(counts, dims=("branch", "eps", "reduced", "chain"),
                         coords={"branch": branches, "eps": val["eps"].values,
-                                "reduced": [REDUCED_NAMES[r] for r in reduced], "chain": [CHAIN_NAMES[c] for c in chain]},
+                                "reduced": [REDUCED_NAMES[r] for r in reduced],
+                                "chain": [CHAIN_NAMES[c] for c in chain]},
                         name="count", attrs={"long_name": "sample points by reduced verdict and chain verdict"})
 
 
