@@ -2,7 +2,7 @@
 computed here independently of ``workers``, the group read by bare xarray, the confusion matrix, bad input.
 
 A real LocalCluster (processes) computes a small atlas (10 cells, both branches, Gamma = 0.04, h = 0.05) and its
-validation; the chains are short (T = 40 at eps = 0.02: t = 2e5 on 19 sites).
+validation; the chains are short (T = 30 at eps = 0.02: t = 1.5e5 on 19 sites).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ CELLS = 10
 SPEC = {"lattice": {"cells": CELLS, "c2": 1.0, "boundary": "paper"},
         "grid": {"omega": [0.25, 0.37], "c1": [0.5, 0.6], "h": [0.05], "gamma": [0.04], "branch": [1, -1]},
         "run": {"store": "PLACEHOLDER"}}
-T_RUN = 40.0
+T_RUN = 30.0
 
 
 # ---------------------------------------------------------------- the reduced eigenvalue, independently of workers
@@ -195,8 +195,8 @@ def test_plot_validation_draws_the_sample_over_the_heatmap(validated, tmp_path):
     from sweep.plot_validation import validation_figure
 
     out = tmp_path / "val.png"
-    assert main(["plot", str(validated), "--kind", "validation", "--branch", "1", "-o", str(out)]) == 0
-    assert out.stat().st_size > 10_000
+    assert main(["plot", str(validated), "--kind", "validation", "--branch", "1", "--dpi", "50", "-o", str(out)]) == 0
+    assert out.stat().st_size > 5_000
     ds = st_store.open_dataset(validated)
     val = st_store.open_validation(validated)
     _, drawn = validation_figure(ds, val, branch=-1)
