@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "sweep.cli_serve",      # serve, submit, campaigns, watch, cancel
     "sweep.cli_boundaries", # boundaries
     "sweep.cli_extend",     # extend
+    "sweep.cli_validation", # validate
 ]
 
 
