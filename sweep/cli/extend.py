@@ -41,7 +41,7 @@ def parse_values(axis: str, text: str) -> list[float]:
 
 
 def register(subparsers) -> None:
-    from sweep.cli_campaign import _cluster_options
+    from sweep.cli.campaign import _cluster_options
 
     p = subparsers.add_parser("extend", help="grow an atlas: more gamma, h, branch, c1 or omega values, in place")
     p.add_argument("store", metavar="STORE", help="the atlas to grow (a path or an s3:// URL)")
@@ -56,7 +56,7 @@ def register(subparsers) -> None:
 
 
 def _extend(args) -> int:
-    from sweep.cli_campaign import _campaign_kwargs, _existing_store, _exit_code, _sigterm_to_interrupt
+    from sweep.cli.campaign import _campaign_kwargs, _existing_store, _exit_code, _sigterm_to_interrupt
     from sweep.spec import check_size, load_spec
 
     add = {axis: parse_values(axis, getattr(args, axis)) for axis in AXES if getattr(args, axis) is not None}

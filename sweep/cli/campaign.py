@@ -229,7 +229,7 @@ def _show(args) -> int:
 
     read_spec(path)  # a sweep atlas
     if getattr(args, "validation", False):
-        from sweep.cli_validation import show_validation
+        from sweep.cli.validation import show_validation
 
         return show_validation(path, as_json=args.json)
     import sweep

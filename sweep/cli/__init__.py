@@ -17,14 +17,14 @@ from sweep.errors import InputError, SweepError
 __all__ = ["main", "build_parser"]
 
 COMMAND_MODULES = [
-    "sweep.cli_point",      # point
-    "sweep.cli_campaign",   # run, resume, status, show, verify
-    "sweep.cli_simulate",   # simulate
-    "sweep.cli_plot",       # plot, paper
-    "sweep.cli_serve",      # serve, submit, campaigns, watch, cancel
-    "sweep.cli_boundaries", # boundaries
-    "sweep.cli_extend",     # extend
-    "sweep.cli_validation", # validate
+    "sweep.cli.point",      # point
+    "sweep.cli.campaign",   # run, resume, status, show, verify
+    "sweep.cli.simulate",   # simulate
+    "sweep.cli.plot",       # plot, paper
+    "sweep.cli.serve",      # serve, submit, campaigns, watch, cancel
+    "sweep.cli.boundaries", # boundaries
+    "sweep.cli.extend",     # extend
+    "sweep.cli.validation", # validate
 ]
 
 
@@ -63,6 +63,3 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from sweep.cli_point import add_state_arguments
+from sweep.cli.point import add_state_arguments
 from sweep.errors import InputError
 from sweep.validate import float_arg as _float
 from sweep.validate import int_arg as _int
