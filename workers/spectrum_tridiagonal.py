@@ -57,7 +57,7 @@ QL_DEFLATE = 1e-9
 TRACE_RTOL = 1e-9  # the trace identities, relative to M * scale (scale**2 for the squares)
 LAMBDA_TOL = 1e-10  # max Re lambda is certified to this (absolute)
 PAIR_TOL = 1e-8  # |Im z| below this (relative) makes a QL eigenvalue a real root
-MAX_POLISH = 4  # rounds of Weierstrass steps on the roots that matter
+MAX_POLISH = 10  # rounds of Weierstrass steps on the roots that matter
 MAX_POLISHED = 64  # more roots to polish than this in one round: one full Jacobi step instead
 
 # return codes of the kernel
@@ -700,9 +700,21 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
         if ir.size + ic.size > MAX_POLISHED:  # a full Jacobi step is cheaper than the updates
             re = re - wr
             cx = cx - wc
-            if np.any(cx.imag <= 0):
-                info["reason"] = "pairing"
-                return None, info
+            crossed = np.flatnonzero(cx.imag <= 0)
+            if crossed.size:  # a pair that steps onto the real axis: two real roots from now on
+                re, cx = _retype(re, cx, crossed)
+                info["retyped"] = info.get("retyped", 0) + crossed.size
+                wr, wc = np.zeros(re.size), np.zeros(cx.size, dtype=complex)
+            weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
+            continue
+        crossed = np.flatnonzero((cx - wc).imag <= 0)
+        crossed = crossed[np.isin(crossed, ic)]
+        if crossed.size:  # re-typed as two real roots, then every correction recomputed (O(M^2), rare)
+            cx = cx.copy()
+            cx[crossed] = cx[crossed] - wc[crossed]
+            re, cx = _retype(re, cx, crossed)
+            info["retyped"] = info.get("retyped", 0) + crossed.size
+            wr, wc = np.zeros(re.size), np.zeros(cx.size, dtype=complex)
             weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
             continue
         for i in ir:
@@ -727,6 +739,16 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
         weierstrass_ba(bands, re, cx, ir, ic, wr, wc)
     info["reason"] = "radius"
     return None, info
+
+
+def _retype(re: np.ndarray, cx: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The complex roots ``cx[idx]`` (upper half plane, one per conjugate pair) replaced by two real roots each,
+    Re z -+ |Im z| (a pair that the iteration pushes onto the real axis splits into two real eigenvalues there);
+    the inclusion test afterwards decides, as for every other root."""
+    z = cx[idx]
+    d = np.maximum(np.abs(z.imag), 1e-300)
+    extra = np.concatenate([z.real - d, z.real + d])
+    return np.concatenate([re, extra]), np.delete(cx, idx)
 
 
 def _fail(info: dict) -> None:

@@ -70,6 +70,10 @@ def main():
     per = {}
     for cells in args.cells:
         pts, chi = states(cells, args.points)
+        for nu, phi, lat in pts[:2]:  # untimed: numba's first calls (compilation or its disk cache) and LAPACK's
+            phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False)
+            phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False, method=args.method,
+                                  tracker=ss.Tracker())
         t0 = time.perf_counter()
         dense = [phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False) for nu, phi, lat in pts]
         td = (time.perf_counter() - t0) / len(pts)
