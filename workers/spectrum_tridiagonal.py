@@ -657,86 +657,89 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
     wr = np.zeros(re.size)
     wc = np.zeros(cx.size, dtype=complex)
     weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
-    for rnd in range(MAX_POLISH + 1):
-        rr = m * np.abs(wr)
-        rc = m * np.abs(wc)
-        if not (np.all(np.isfinite(rr)) and np.all(np.isfinite(rc))):
-            info["reason"] = "radius"
-            return None, info
-        ub_r, ub_c, iso = _bounds(re, cx, rr, rc, gamma)
-        if exact_zero and re.size:
-            k0 = int(np.argmin(np.abs(re)))
-            if iso[k0] and abs(re[k0]) <= rr[k0]:
-                re[k0] = 0.0
-                ub_r[k0] = 0.0
-        lam_r = -gamma + np.sqrt(np.maximum(gamma * gamma - re, 0.0))
-        lam_c = -gamma + np.abs(np.sqrt(gamma * gamma - cx).real)
-        top = max(lam_r.max(initial=-np.inf), lam_c.max(initial=-np.inf))
-        bad_r = ub_r > top + tol
-        bad_c = ub_c > top + tol
-        # the leading eigenvalue's type: its disk must hold exactly one eigenvalue of that type
-        lead_c = lam_c.max(initial=-np.inf) >= lam_r.max(initial=-np.inf)
-        if lead_c and cx.size:
-            k = int(np.argmax(lam_c))
-            dist_r = np.abs(re - cx[k]) if re.size else np.zeros(0)
-            alone = cx[k].imag > rc[k] and np.all(dist_r > rr + rc[k])
-            others = np.abs(cx - cx[k]) > rc + rc[k]
-            others[k] = True
-            alone = alone and bool(np.all(others)) and bool(np.all(np.abs(cx - np.conj(cx[k])) > rc + rc[k]))
-            if not alone:
-                bad_c[k] = True
-        elif re.size:
-            k = int(np.argmax(lam_r))
-            if not iso[k]:
-                bad_r[k] = True
-        if not bad_r.any() and not bad_c.any():
-            info["rounds"] = rnd
-            return np.concatenate([re, cx, np.conj(cx)]), info
-        if rnd == MAX_POLISH:
-            break
-        ir = np.flatnonzero(bad_r)
-        ic = np.flatnonzero(bad_c)
-        info["polished"] += ir.size + ic.size
-        if ir.size + ic.size > MAX_POLISHED:  # a full Jacobi step is cheaper than the updates
-            re = re - wr
-            cx = cx - wc
-            crossed = np.flatnonzero(cx.imag <= 0)
-            if crossed.size:  # a pair that steps onto the real axis: two real roots from now on
+    # coinciding or overflowing roots give inf/nan corrections: the finite checks below turn them into a
+    # dense fallback (reason "radius"), so numpy's warnings about them are not needed
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for rnd in range(MAX_POLISH + 1):
+            rr = m * np.abs(wr)
+            rc = m * np.abs(wc)
+            if not (np.all(np.isfinite(rr)) and np.all(np.isfinite(rc))):
+                info["reason"] = "radius"
+                return None, info
+            ub_r, ub_c, iso = _bounds(re, cx, rr, rc, gamma)
+            if exact_zero and re.size:
+                k0 = int(np.argmin(np.abs(re)))
+                if iso[k0] and abs(re[k0]) <= rr[k0]:
+                    re[k0] = 0.0
+                    ub_r[k0] = 0.0
+            lam_r = -gamma + np.sqrt(np.maximum(gamma * gamma - re, 0.0))
+            lam_c = -gamma + np.abs(np.sqrt(gamma * gamma - cx).real)
+            top = max(lam_r.max(initial=-np.inf), lam_c.max(initial=-np.inf))
+            bad_r = ub_r > top + tol
+            bad_c = ub_c > top + tol
+            # the leading eigenvalue's type: its disk must hold exactly one eigenvalue of that type
+            lead_c = lam_c.max(initial=-np.inf) >= lam_r.max(initial=-np.inf)
+            if lead_c and cx.size:
+                k = int(np.argmax(lam_c))
+                dist_r = np.abs(re - cx[k]) if re.size else np.zeros(0)
+                alone = cx[k].imag > rc[k] and np.all(dist_r > rr + rc[k])
+                others = np.abs(cx - cx[k]) > rc + rc[k]
+                others[k] = True
+                alone = alone and bool(np.all(others)) and bool(np.all(np.abs(cx - np.conj(cx[k])) > rc + rc[k]))
+                if not alone:
+                    bad_c[k] = True
+            elif re.size:
+                k = int(np.argmax(lam_r))
+                if not iso[k]:
+                    bad_r[k] = True
+            if not bad_r.any() and not bad_c.any():
+                info["rounds"] = rnd
+                return np.concatenate([re, cx, np.conj(cx)]), info
+            if rnd == MAX_POLISH:
+                break
+            ir = np.flatnonzero(bad_r)
+            ic = np.flatnonzero(bad_c)
+            info["polished"] += ir.size + ic.size
+            if ir.size + ic.size > MAX_POLISHED:  # a full Jacobi step is cheaper than the updates
+                re = re - wr
+                cx = cx - wc
+                crossed = np.flatnonzero(cx.imag <= 0)
+                if crossed.size:  # a pair that steps onto the real axis: two real roots from now on
+                    re, cx = _retype(re, cx, crossed)
+                    info["retyped"] = info.get("retyped", 0) + crossed.size
+                    wr, wc = np.zeros(re.size), np.zeros(cx.size, dtype=complex)
+                weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
+                continue
+            crossed = np.flatnonzero((cx - wc).imag <= 0)
+            crossed = crossed[np.isin(crossed, ic)]
+            if crossed.size:  # re-typed as two real roots, then every correction recomputed (O(M^2), rare)
+                cx = cx.copy()
+                cx[crossed] = cx[crossed] - wc[crossed]
                 re, cx = _retype(re, cx, crossed)
                 info["retyped"] = info.get("retyped", 0) + crossed.size
                 wr, wc = np.zeros(re.size), np.zeros(cx.size, dtype=complex)
-            weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
-            continue
-        crossed = np.flatnonzero((cx - wc).imag <= 0)
-        crossed = crossed[np.isin(crossed, ic)]
-        if crossed.size:  # re-typed as two real roots, then every correction recomputed (O(M^2), rare)
-            cx = cx.copy()
-            cx[crossed] = cx[crossed] - wc[crossed]
-            re, cx = _retype(re, cx, crossed)
-            info["retyped"] = info.get("retyped", 0) + crossed.size
-            wr, wc = np.zeros(re.size), np.zeros(cx.size, dtype=complex)
-            weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
-            continue
-        for i in ir:
-            old = re[i]
-            new = old - wr[i]
-            f = (re - old) / (re - new)
-            f[i] = 1.0
-            wr *= f
-            wc *= (cx - old) / (cx - new)
-            re[i] = new
-        for i in ic:
-            old = cx[i]
-            new = old - wc[i]
-            if new.imag <= 0:
-                info["reason"] = "pairing"
-                return None, info
-            wr *= np.abs(re - old) ** 2 / np.abs(re - new) ** 2
-            f = (cx - old) * (cx - np.conj(old)) / ((cx - new) * (cx - np.conj(new)))
-            f[i] = 1.0
-            wc *= f
-            cx[i] = new
-        weierstrass_ba(bands, re, cx, ir, ic, wr, wc)
+                weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
+                continue
+            for i in ir:
+                old = re[i]
+                new = old - wr[i]
+                f = (re - old) / (re - new)
+                f[i] = 1.0
+                wr *= f
+                wc *= (cx - old) / (cx - new)
+                re[i] = new
+            for i in ic:
+                old = cx[i]
+                new = old - wc[i]
+                if new.imag <= 0:
+                    info["reason"] = "pairing"
+                    return None, info
+                wr *= np.abs(re - old) ** 2 / np.abs(re - new) ** 2
+                f = (cx - old) * (cx - np.conj(old)) / ((cx - new) * (cx - np.conj(new)))
+                f[i] = 1.0
+                wc *= f
+                cx[i] = new
+            weierstrass_ba(bands, re, cx, ir, ic, wr, wc)
     info["reason"] = "radius"
     return None, info
 
