@@ -37,6 +37,9 @@ def main() -> None:
     times = {"reference only": 0.0, "with the verdict": 0.0}
     counts = np.zeros(6, dtype=int)
     extra = settled_2n = 0
+    # untimed: the first calls load (or compile) the numba kernels of the larger lattices' spectrum path
+    compute_unit(omega[::20], [0.65], 0.05, 0.04, 1, cells=args.cells,
+                 verdict={"factors": vd.DEFAULT_CRITERION.factors})
     for branch in (1, -1):
         for c1 in c1_values:
             for name, factors in (("reference only", ()), ("with the verdict", vd.DEFAULT_CRITERION.factors)):
