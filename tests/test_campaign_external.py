@@ -11,6 +11,7 @@ from workers import status as st
 pytestmark = pytest.mark.cluster
 
 
+@pytest.mark.slow  # an external scheduler and workers: about a minute
 def test_run_on_an_external_scheduler(dask_processes, small_spec, tmp_path):
     # a relative store is relative to the driver's working directory, which the workers do not share
     small_spec["run"]["store"] = "atlas.zarr"

@@ -71,7 +71,8 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# c1 inserted in the middle (blocks moved and recomputed) runs by default; every other axis is slow-marked
+@pytest.mark.parametrize("case", [c if c == "c1" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
 def test_an_atlas_grown_along_an_axis_equals_one_computed_from_scratch(case, base, tmp_path, client):
     add, expected = CASES[case]
     path = _copy(base, tmp_path)

@@ -165,6 +165,7 @@ def test_right_edge_instability_window_is_abs_omega_below_chi():
 
 
 # --------------------------------------------------------------------------- the left-edge state on both paths
+@pytest.mark.slow  # two 50-cell lines on both paths: ~20 s
 def test_open_chain_left_edge_state_equals_the_paper_boundary_state():
     """c1 = 0.5, 50 cells: the far end is 0.5^50 away, so inside the gap the open chain's left-edge state is the
     paper-boundary state to 1e-8 in power, on both paths, along the issue's line (which starts below the onset);

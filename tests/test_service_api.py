@@ -305,6 +305,7 @@ def test_tokens_never_logged(svc):
         assert token[len("swp_"):][:12] not in log
 
 
+@pytest.mark.slow  # three campaigns through a service: ~30 s
 def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
     def slow(h: float) -> dict:
         spec = tiny_spec(cells=8, h=[h], c1={"start": 0.15, "stop": 0.75, "num": 8})

@@ -95,6 +95,7 @@ async def _zero(client) -> bool:
     return await _executing(client) == 0
 
 
+@pytest.mark.slow  # units of ~15 s each
 def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
     path = tmp_path / "atlas.zarr"
     spec = parse_spec(slow_spec(path))
@@ -124,6 +125,7 @@ def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
     assert np.all(st_store.scan(plan, path).states == DONE)
 
 
+@pytest.mark.slow  # units of ~15 s each
 def test_cancel_through_the_api_is_bounded_by_the_cancel_timeout(tmp_path):
     """A running campaign whose units take far longer than ``--cancel-timeout``: POST .../cancel reaches
     ``cancelled`` within the timeout (plus bookkeeping), not when the units would have finished, and the

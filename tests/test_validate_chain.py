@@ -149,6 +149,7 @@ def test_criterion_order():
 
 
 # ---------------------------------------------------------------- the chain against the reduced model
+@pytest.mark.slow  # the validated fixture: an atlas and chain runs, 1-2 min
 def test_chain_growth_rates_agree_with_eps2_lambda_over_2(validated):
     val = xr.open_zarr(validated, group="validation").load()  # bare xarray reads the group
     assert val.sizes["sample"] == 6 and val.sizes["eps"] == 1 and float(val.eps[0]) == 0.02
@@ -176,6 +177,7 @@ def test_chain_growth_rates_agree_with_eps2_lambda_over_2(validated):
     assert checked >= 2  # the branch s = +1 points of this atlas are all clearly unstable (real lambda ~ 0.1)
 
 
+@pytest.mark.slow  # the validated fixture: an atlas and chain runs, 1-2 min
 def test_show_validation_prints_the_confusion_matrix(validated, capsys):
     val = xr.open_zarr(validated, group="validation").load()
     assert main(["show", "--validation", str(validated), "--json"]) == 0
@@ -190,6 +192,7 @@ def test_show_validation_prints_the_confusion_matrix(validated, capsys):
     assert "branch +1, eps 0.02" in text and "branch -1, eps 0.02" in text
 
 
+@pytest.mark.slow  # the validated fixture: an atlas and chain runs, 1-2 min
 def test_plot_validation_draws_the_sample_over_the_heatmap(validated, tmp_path):
     from sweep import store as st_store
     from sweep.plot_validation import validation_figure
@@ -206,6 +209,7 @@ def test_plot_validation_draws_the_sample_over_the_heatmap(validated, tmp_path):
     np.testing.assert_array_equal(np.sort(pts["c1"]), np.sort(val.c1.values[mine]))
 
 
+@pytest.mark.slow  # the validated fixture: an atlas and chain runs, 1-2 min
 def test_rerun_with_the_same_options_runs_nothing(validated, client):
     from sweep.runner import run_validation
 
@@ -221,6 +225,7 @@ def test_rerun_with_the_same_options_runs_nothing(validated, client):
     (["--amplitude", "0.5"], "--amplitude"), (["--series", "3"], "--series"), (["--eps", "abc"], "--eps"),
     (["--seed", "4"], "--seed"),  # another sample on a validated atlas: refused, naming the option
 ])
+@pytest.mark.slow  # the validated fixture: an atlas and chain runs, 1-2 min
 def test_bad_input_exits_2_naming_the_field_and_writes_nothing(validated, capsys, argv, field):
     before = snapshot(validated)
     rc = main(["validate", str(validated), "--size", "6", "--seed", "3", "--T", str(T_RUN), *argv])

@@ -363,7 +363,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
                  responses={200: {"model": m.Campaign, "description": "a replay of an earlier request with the same "
                                   "`Idempotency-Key` and body: the campaign that request made",
                                   "headers": {"Location": {"schema": {"type": "string"}}}},
-                            **_responses(409, 413, 415, 429)},
+                            **_responses(404, 409, 413, 415, 429)},
                  summary="submit a campaign (spec as JSON or TOML)",
                  openapi_extra={"requestBody": {"required": True, "content": {
                      "application/json": {"schema": {"$ref": "#/components/schemas/CampaignSpec"},
