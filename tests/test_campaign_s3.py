@@ -81,11 +81,15 @@ def s3(tmp_path_factory):
     os.environ.update(settings)
     import s3fs
 
+    # fsspec keeps one S3FileSystem per argument set in each process, and the endpoint comes from os.environ at
+    # construction: an instance left by another module's server (a port now dead) would be reused here
+    s3fs.S3FileSystem.clear_instance_cache()
     fs = s3fs.S3FileSystem(skip_instance_cache=True)
     fs.mkdir(BUCKET)
     try:
         yield fs
     finally:
+        s3fs.S3FileSystem.clear_instance_cache()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
