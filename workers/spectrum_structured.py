@@ -80,77 +80,9 @@ def _kernels():
         return _KERNELS
     from numba import njit
 
-    @njit(cache=True, error_model="numpy")
-    def _renorm(m, e):
-        a = abs(m.real) + abs(m.imag)
-        if a > 1e150:
-            return m * 1e-150, e + 150
-        if a < 1e-150 and a > 0:
-            return m * 1e150, e - 150
-        return m, e
-
-    @njit(cache=True, error_model="numpy")
-    def det_band(bands, z, w):
-        """det(BA - z I) = m * 10^e by a banded LU with partial pivoting (lower 2, upper 2 -> 4).
-
-        ``w`` is a (3, 6) work array of z's dtype: the active rows, columns k..k+5.
-        """
-        n = bands.shape[0]
-        w[:] = 0
-        nact = min(3, n)
-        for i in range(nact):
-            # row i, columns 0..4 relative to k = 0: entry at column c is bands[i, c - i + 2]
-            for c in range(5):
-                off = c - i
-                if -2 <= off <= 2 and c < n:
-                    w[i, c] = bands[i, off + 2]
-            w[i, i] -= z
-        m = 1.0 + 0.0 * z
-        e = 0
-        for k in range(n):
-            # pivot among the active rows by |column k|
-            p = 0
-            best = abs(w[0, 0])
-            for i in range(1, nact):
-                v = abs(w[i, 0])
-                if v > best:
-                    best = v
-                    p = i
-            if p != 0:
-                for c in range(6):
-                    t = w[0, c]
-                    w[0, c] = w[p, c]
-                    w[p, c] = t
-                m = -m
-            piv = w[0, 0]
-            if piv == 0:
-                return 0.0 * m, 0
-            m = m * piv
-            m, e = _renorm(m, e)
-            inv = 1.0 / piv
-            for i in range(1, nact):
-                f = w[i, 0] * inv
-                if f != 0:
-                    for c in range(1, 5):
-                        w[i, c] -= f * w[0, c]
-            # shift: rows 1.. become 0.., columns left by one; load row k + 3
-            for i in range(1, nact):
-                for c in range(5):
-                    w[i - 1, c] = w[i, c + 1]
-                w[i - 1, 5] = 0
-            nact -= 1
-            r = k + 3
-            if r < n:
-                for c in range(6):
-                    w[nact, c] = 0
-                # relative to the new k' = k + 1: row r's column r - 2 sits at index 0
-                for c in range(5):
-                    col = r - 2 + c
-                    if col < n:
-                        w[nact, c] = bands[r, c]
-                w[nact, 2] -= z
-                nact += 1
-        return m, e
+    # the determinant det(BA - z I) by a banded LU: the module-level kernel of the tridiagonal path (one
+    # copy, cached on disk by numba; closures are not)
+    from workers.spectrum_tridiagonal import _renorm, det_band
 
     @njit(cache=True, error_model="numpy")
     def sweep(bands, re, cx, rw, cw, m_total):
