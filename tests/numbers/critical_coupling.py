@@ -18,7 +18,6 @@ the first c1 at which the N-cell lattice is unstable at all (the number a single
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -111,15 +110,9 @@ def table() -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", metavar="FILE", help="exit 1 unless FILE contains this table")
-    args = ap.parse_args()
-    text = table()
-    print(text)
-    if args.check and text not in Path(args.check).read_text():
-        print(f"{args.check} does not hold this table", file=sys.stderr)
-        return 1
-    return 0
+    from doctable import main as doctable_main
+
+    return doctable_main(__doc__, table)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ The atlases are those of ``sweep paper`` (OUTDIR/atlases/paper_fig5_*.zarr), tra
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -56,16 +55,9 @@ def tables(stores: list[str]) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("stores", nargs="+")
-    ap.add_argument("--check", metavar="FILE")
-    args = ap.parse_args()
-    text = tables(args.stores)
-    print(text)
-    if args.check and text not in Path(args.check).read_text():
-        print(f"{args.check} does not hold these tables", file=sys.stderr)
-        return 1
-    return 0
+    from doctable import main as doctable_main
+
+    return doctable_main(__doc__, tables, "many")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ goes to zero like 2 nu: the pitchfork from psi = 0, a closed-form existence boun
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -77,15 +76,9 @@ def table() -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", metavar="FILE", help="exit 1 unless FILE contains this table")
-    args = ap.parse_args()
-    text = table()
-    print(text)
-    if args.check and text not in Path(args.check).read_text():
-        print(f"{args.check} does not hold this table", file=sys.stderr)
-        return 1
-    return 0
+    from doctable import main as doctable_main
+
+    return doctable_main(__doc__, table)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ the agreement of the chain's growth rates with eps^2 lambda / 2 over the points 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -48,19 +47,9 @@ def tables(store: str) -> str:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("store")
-    p.add_argument("--check", default=None, help="a Markdown file that must hold exactly these tables")
-    args = p.parse_args()
-    text = tables(args.store)
-    if args.check is None:
-        print(text, end="")
-        return 0
-    if text not in Path(args.check).read_text():
-        print(f"{args.check} does not hold the validation tables of {args.store}; they are:\n{text}", file=sys.stderr)
-        return 1
-    print(f"ok: {args.check} holds the validation tables of {args.store}")
-    return 0
+    from doctable import main as doctable_main
+
+    return doctable_main(__doc__, tables, "one")
 
 
 if __name__ == "__main__":
