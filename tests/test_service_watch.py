@@ -1,12 +1,18 @@
 """`sweep watch` against a real `sweep serve`: a late watch starts at the campaign's progress and never moves back.
 
 Issue 17: a watch attached to a campaign that was already half done replayed every past event (the bar jumped
-to 100 %, restarted at 0 % and showed negative rates). Here a campaign is run to about half, cancelled, held
-in the queue behind another one (``--max-running 1``) and resubmitted; `sweep watch` attaches while it is
-queued, half done, and its line-mode output (stderr is a pipe, not a terminal) is read line by line. Every
-step is gated on events or on the watch's own output, never on sleeps. The same replay on a pseudo-terminal
-draws the bar. The first tests check :class:`sweep.service.client.WatchProgress` (what is shown, event by
-event) without a service.
+to 100 %, restarted at 0 % and showed negative rates), and the "submitted" line of `sweep submit` came after the
+bar. Here a campaign is run to about half, cancelled, held in the queue behind another one (``--max-running 1``)
+and resubmitted; `sweep watch` attaches while it is queued, half done, and its line-mode output (stderr is a
+pipe, not a terminal) is read line by line. Another campaign is submitted with `sweep submit --watch` (its
+stdout and stderr in one pipe: the id, the "submitted" line, then the watch's lines, in that order) while a
+second `sweep watch` attaches to it once units have committed. Every step is gated on events or on the
+watch's own output, never on sleeps. The same replay on a pseudo-terminal draws the bar. The first tests check
+:class:`sweep.service.client.WatchProgress` (what is shown, event by event) without a service.
+
+The service computes on an external dask cluster (one single-threaded worker at nice 0) rather than its
+embedded one: the embedded workers run at nice 10 in a lowered scheduling group, and on a machine shared with
+other test runs they starve (at load 15, no unit of an 80-point campaign had committed after 5 min).
 """
 
 from __future__ import annotations
@@ -19,10 +25,12 @@ import re
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 
 from sweep.service.client import WatchProgress
+from tests.test_service_security_support import dask_cluster
 from tests.test_service_support import (
     Service,
     add_token,
@@ -41,13 +49,14 @@ LINE = re.compile(r"^(?P<id>c_\w+) (?P<done>\d+)/(?P<total>\d+) (?P<state>[a-z]+
 def svc(tmp_path_factory):
     state = tmp_path_factory.mktemp("watch-state")
     token = add_token(state, "alice")
-    service = Service(state, "--workers", "1", "--max-running", "1", "--cancel-timeout", "60")
-    service.token = token
-    try:
-        service.start(timeout=300)  # the embedded cluster's first start is slow on a loaded machine
-        yield service
-    finally:
-        service.stop()
+    with dask_cluster(tmp_path_factory.mktemp("watch-dask"), workers=1) as address:  # one unit in flight at a time
+        service = Service(state, "--scheduler", address, "--max-running", "1", "--cancel-timeout", "60")
+        service.token = token
+        try:
+            service.start(timeout=300)  # slow on a loaded machine
+            yield service
+        finally:
+            service.stop()
 
 
 def slow_spec(cells: int, n_c1: int) -> dict:
@@ -69,8 +78,53 @@ def parse(lines: list[str], cid: str) -> list[dict]:
     return out
 
 
+def cli_env(token: str) -> dict:
+    """The environment of the CLI commands: stdout block-buffered in a pipe as a user's is (without
+    ``PYTHONUNBUFFERED``), so that the order of the output across stdout and stderr is the program's."""
+    env = child_env(SWEEP_TOKEN=token)
+    env.pop("PYTHONUNBUFFERED", None)
+    return env
+
+
 def watch_cmd(svc, cid: str, *extra: str) -> list[str]:
     return [sys.executable, "-m", "sweep.cli", "watch", cid, "--server", svc.url, *extra]
+
+
+class Lines:
+    """The lines a command writes on one of its pipes (``stream``: ``"stdout"`` or ``"stderr"``), as they come."""
+
+    def __init__(self, cmd: list[str], env: dict, stream: str = "stderr", merged: bool = False):
+        pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT if merged else subprocess.PIPE} \
+            if stream == "stdout" else {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE}
+        self.proc = subprocess.Popen(cmd, env=env, text=True, start_new_session=True, **pipes)
+        self.queue: queue.Queue[str | None] = queue.Queue()
+        self.got: list[str] = []
+        threading.Thread(target=self._read, args=(getattr(self.proc, stream),), daemon=True).start()
+
+    def _read(self, pipe) -> None:
+        for text in pipe:
+            self.queue.put(text.rstrip("\n"))
+        self.queue.put(None)
+
+    def next(self, timeout: float) -> str | None:
+        """The next line (None: the pipe closed)."""
+        text = self.queue.get(timeout=timeout)
+        if text is not None:
+            self.got.append(text)
+        return text
+
+    def rest(self, timeout: float) -> list[str]:
+        """Every line until the command ends (each within ``timeout`` s of the one before), then its exit code
+        must be 0; all the lines read."""
+        while self.next(timeout) is not None:
+            pass
+        assert self.proc.wait(timeout=60) == 0, self.got
+        return self.got
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
 
 
 def _unit(seq: int, done: int, total: int = 80, rate: float | None = 5.0) -> dict:
@@ -118,10 +172,18 @@ def test_watch_progress_from_start_and_a_recount_at_a_new_run():
     assert p.apply(_unit(7, 80, rate=None)) and p.points_per_second is None  # an older service: no rate shown
 
 
+def test_the_line_mode_examples_of_the_docs_are_what_it_prints():
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "service.md").read_text()
+    running = WatchProgress(120, 180, "running", 4.2)  # 60 points left at 4.2 pt/s: 14.3 s
+    for p in (running, WatchProgress(180, 180, "succeeded")):
+        assert f"`{p.line('c_1a2b3c4d5e6f')}`" in doc, p.line("c_1a2b3c4d5e6f")
+    assert LINE.match(running.line("c_1a2b3c4d5e6f"))
+
+
 @pytest.mark.cluster
 @pytest.mark.slow  # a service and three campaigns: about 30 s on an idle machine
 def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path):
-    env = child_env(SWEEP_TOKEN=svc.token)
+    env = cli_env(svc.token)
     with svc.client(svc.token) as alice:
         # submit through the CLI with stdout and stderr in one pipe: the id (stdout) comes first
         spec_file = tmp_path / "a.json"
@@ -149,28 +211,14 @@ def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path)
         at_attach = alice.get(f"/campaigns/{cid}").json()["progress"]["points_done"]
         assert at_attach == half
 
-        proc = subprocess.Popen(watch_cmd(svc, cid), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, start_new_session=True)
-        lines: queue.Queue[str | None] = queue.Queue()
-
-        def read() -> None:
-            for text in proc.stderr:
-                lines.put(text.rstrip("\n"))
-            lines.put(None)
-
-        threading.Thread(target=read, daemon=True).start()
+        watch = Lines(watch_cmd(svc, cid), env)
         try:
-            first = lines.get(timeout=120)  # the watch has attached: now let the campaign run
-            assert first is not None, "the watch ended without a line"
+            assert watch.next(timeout=120) is not None, "the watch ended without a line"
+            # the watch has attached: now let the campaign run
             assert alice.post(f"/campaigns/{blocker}/cancel").status_code == 202
-            got = [first]
-            while (text := lines.get(timeout=300)) is not None:
-                got.append(text)
-            assert proc.wait(timeout=60) == 0, got
+            got = watch.rest(timeout=300)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+            watch.kill()
 
     shown = parse(got, cid)
     assert shown[0]["done"] >= at_attach and shown[0]["state"] == "queued", got[0]
@@ -216,6 +264,67 @@ def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path)
     assert percents and percents == sorted(percents) and percents[-1] == 100, screen[-2000:]
     assert "succeeded" in screen and "-" not in "".join(re.findall(r"[-\d.,]+pt/s", screen))
     assert "it/s" not in screen and "?" not in screen
+
+
+def run_rates(evs: list[dict], after_seq: int = 0) -> set[str]:
+    """The rates the service reported in the ``unit`` events after ``after_seq``, as the line mode prints them."""
+    return {f"{e['data']['points_per_second']:,.1f}" for e in evs if e["type"] == "unit" and e["seq"] > after_seq}
+
+
+def assert_follows(shown: list[dict], start: int, total: int) -> None:
+    """What a watch must show: from at least ``start`` points, never back, never a negative rate, one line per
+    change, and a last line at ``succeeded`` with every point done."""
+    done = [s["done"] for s in shown]
+    assert done[0] >= start, f"the watch started below the progress at attach ({start}): {done}"
+    assert done == sorted(done), f"the progress moved backwards: {done}"
+    assert all(s["total"] == total for s in shown)
+    assert all(s["rate"] is None or s["rate"] > 0 for s in shown)
+    assert len({tuple(s.items()) for s in shown}) == len(shown), "a line repeats without a change"
+    assert shown[-1] == {"done": total, "total": total, "state": "succeeded", "rate": None}
+
+
+@pytest.mark.cluster
+def test_submit_watch_prints_in_order_and_a_watch_attached_mid_run_starts_at_its_progress(svc, tmp_path):
+    env = cli_env(svc.token)
+    spec_file = tmp_path / "b.json"
+    spec_file.write_text(json.dumps(slow_spec(cells=10, n_c1=6)))  # 12 units, 120 points, a new atlas
+    total = 120
+    # stdout and stderr in one pipe: the order in which the two streams were written is the order read
+    sub = Lines([sys.executable, "-m", "sweep.cli", "submit", os.fspath(spec_file), "--server", svc.url, "--watch"],
+                env, stream="stdout", merged=True)
+    late = None
+    try:
+        cid = sub.next(timeout=120)
+        assert cid is not None and re.fullmatch(r"c_\w+", cid), sub.got
+        with svc.client(svc.token) as alice:
+            wait_units(alice, cid, 3, timeout=300)
+            camp = alice.get(f"/campaigns/{cid}").json()
+            at_attach = camp["progress"]["points_done"]
+            assert at_attach >= 30
+            late = Lines(watch_cmd(svc, cid), env)
+            late_got = late.rest(timeout=300)
+            got = sub.rest(timeout=300)
+            evs = events(alice, cid)
+    finally:
+        sub.kill()
+        if late is not None:
+            late.kill()
+
+    # sweep submit --watch: the id, then the "submitted" line (no hint to watch: it does), then the watch's lines
+    assert got[0] == cid and got[1] == f"submitted {cid} (queued, {total} points)", got
+    shown = parse(got[2:], cid)
+    assert shown[0] == {"done": 0, "total": total, "state": "queued", "rate": None}, got
+    assert_follows(shown, 0, total)
+    assert "running" in [s["state"] for s in shown], "the watch saw none of the run"
+    rates = [s["rate"] for s in shown if s["rate"] is not None]
+    assert rates and {f"{r:,.1f}" for r in rates} <= run_rates(evs), "a rate that the service did not report"
+
+    # the watch attached after 3 units: from the progress then (running, or already at the end), never back
+    late_shown = parse(late_got, cid)
+    assert_follows(late_shown, at_attach, total)
+    assert late_shown[0]["state"] in ("running", "succeeded"), late_got
+    # after its first line (the rate GET /campaigns/{id} reported), every rate is one of a unit event's
+    assert {f"{s['rate']:,.1f}" for s in late_shown[1:] if s["rate"] is not None} <= run_rates(evs)
 
 
 def _on_a_terminal(cmd: list[str], env: dict) -> str:

@@ -119,6 +119,10 @@ def register(subparsers) -> None:
     p.add_argument("spec", metavar="SPEC", help="campaign spec (.toml or .json)")
     p.add_argument("--priority", type=int, default=0, help="higher starts first among your campaigns")
     p.add_argument("--idempotency-key", metavar="KEY", help="resending with the same key never makes a second one")
+    p.add_argument("--watch", action="store_true",
+                   help="then follow it as `sweep watch` does (after the id and the \"submitted\" line); exit 0 if "
+                        "it succeeded")
+    p.add_argument("--lines", action="store_true", help="with --watch: one line per change instead of a bar")
     _client_options(p)
     p.set_defaults(func=_submit)
 
@@ -127,13 +131,18 @@ def register(subparsers) -> None:
     _client_options(p)
     p.set_defaults(func=_campaigns)
 
-    p = subparsers.add_parser("watch", help="a live progress bar of a campaign (from its event stream)")
+    p = subparsers.add_parser(
+        "watch", help="a live progress bar of a campaign (from its event stream)",
+        description="Follow a campaign until it ends: a bar on stderr when stderr is a terminal, else one line per "
+                    "change (ID DONE/TOTAL STATE[, RATE pt/s, ETA M:SS]). A watch of a campaign that is already "
+                    "running starts at its current progress and never moves back; the rate and ETA are the "
+                    "service's (of the current run). Exit 0 if it succeeded, 1 if it failed or was cancelled.")
     p.add_argument("id", metavar="ID")
     p.add_argument("--from-start", action="store_true",
                    help="replay the campaign's history from its first event (default: from its current progress)")
     p.add_argument("--lines", action="store_true",
-                   help="one line per change (ID DONE/TOTAL STATE) instead of a bar; the default when stderr "
-                        "is not a terminal")
+                   help="one line per change (ID DONE/TOTAL STATE[, RATE pt/s, ETA M:SS]) instead of a bar; the "
+                        "default when stderr is not a terminal")
     _client_options(p)
     p.set_defaults(func=_watch)
 
@@ -352,18 +361,23 @@ def _client_error(exc) -> int:
 def _submit(args) -> int:
     from sweep.service.client import ServiceError
 
+    if args.lines and not args.watch:
+        raise InputError("`--lines` goes with `--watch` (it chooses how the campaign is followed)")
     with _client(args) as c:
         try:
             camp = c.submit(Path(args.spec), priority=args.priority, idempotency_key=args.idempotency_key)
         except ServiceError as exc:
             return _client_error(exc)
-    if args.json:
-        print(json.dumps(camp))
-    else:
-        print(camp["id"], flush=True)  # before the stderr line, also when both go to one pipe or file
-        print(f"submitted {camp['id']} ({camp['state']}, {camp['progress']['points_total']:,} points); "
-              f"follow it with `sweep watch {camp['id']}`", file=sys.stderr, flush=True)
-    return 0
+        if args.json:
+            print(json.dumps(camp), flush=True)
+        else:
+            print(camp["id"], flush=True)  # before the stderr line, also when both go to one pipe or file
+            follow = "" if args.watch else f"; follow it with `sweep watch {camp['id']}`"
+            print(f"submitted {camp['id']} ({camp['state']}, {camp['progress']['points_total']:,} points){follow}",
+                  file=sys.stderr, flush=True)
+        if not args.watch:
+            return 0
+        return _follow(c, args, camp)
 
 
 def _campaigns(args) -> int:
@@ -394,33 +408,43 @@ def _campaigns(args) -> int:
 
 
 def _watch(args) -> int:
-    """Follow a campaign: a bar on a terminal, else one line per change, both on stderr (``--json``: the events
-    on stdout). A late watch starts at the campaign's current progress and follows only the events after it;
-    ``--from-start`` replays the history."""
-    from sweep.service.client import ServiceError, WatchProgress
+    from sweep.service.client import ServiceError
 
-    view = None
     with _client(args) as c:
         try:
             camp = c.request("GET", f"/campaigns/{args.id}")
-            progress = WatchProgress.from_start(camp) if args.from_start else WatchProgress.from_campaign(camp)
-            view = None if args.json else _LineView(args.id) if args.lines or not sys.stderr.isatty() \
-                else _BarView(args.id)
-            if view is not None:
-                view.show(progress)
-            for event in c.stream_events(args.id, after=0 if args.from_start else camp["seq"]):
-                changed = progress.apply(event)
-                if args.json:
-                    print(json.dumps(event), flush=True)
-                elif changed or isinstance(view, _BarView):
-                    view.show(progress)
         except ServiceError as exc:
             return _client_error(exc)
-        finally:
-            if view is not None:
-                view.close()
+        return _follow(c, args, camp, from_start=args.from_start)
+
+
+def _follow(c, args, camp: dict, *, from_start: bool = False) -> int:
+    """Follow a campaign (``sweep watch``, ``sweep submit --watch``): a bar on a terminal, else one line per
+    change, both on stderr (``--json``: the events on stdout). A late watch starts at the campaign's current
+    progress (``camp``, as the service returned it) and follows only the events after it; ``from_start``
+    replays the history. Whatever was printed before comes first (stdout is flushed before the first line)."""
+    from sweep.service.client import ServiceError, WatchProgress
+
+    cid = camp["id"]
+    progress = WatchProgress.from_start(camp) if from_start else WatchProgress.from_campaign(camp)
+    view = None if args.json else _LineView(cid) if args.lines or not sys.stderr.isatty() else _BarView(cid)
+    sys.stdout.flush()
+    try:
+        if view is not None:
+            view.show(progress)
+        for event in c.stream_events(cid, after=0 if from_start else camp["seq"]):
+            changed = progress.apply(event)
+            if args.json:
+                print(json.dumps(event), flush=True)
+            elif changed or isinstance(view, _BarView):
+                view.show(progress)
+    except ServiceError as exc:
+        return _client_error(exc)
+    finally:
+        if view is not None:
+            view.close()
     if not isinstance(view, _LineView):  # the line mode's last line says it already
-        print(f"{args.id}: {progress.state}", file=sys.stderr, flush=True)
+        print(f"{cid}: {progress.state}", file=sys.stderr, flush=True)
     return 0 if progress.state == "succeeded" else 1
 
 
