@@ -311,9 +311,10 @@ def test_submit_watch_prints_in_order_and_a_watch_attached_mid_run_starts_at_its
             late.kill()
 
     # sweep submit --watch: the id, then the "submitted" line (no hint to watch: it does), then the watch's lines
-    assert got[0] == cid and got[1] == f"submitted {cid} (queued, {total} points)", got
+    # (the dispatcher may start it before the response is made: then it says running)
+    assert got[0] == cid and re.fullmatch(rf"submitted {cid} \((queued|running), {total} points\)", got[1]), got
     shown = parse(got[2:], cid)
-    assert shown[0] == {"done": 0, "total": total, "state": "queued", "rate": None}, got
+    assert shown[0] == {"done": 0, "total": total, "state": got[1].split("(")[1].split(",")[0], "rate": None}, got
     assert_follows(shown, 0, total)
     assert "running" in [s["state"] for s in shown], "the watch saw none of the run"
     rates = [s["rate"] for s in shown if s["rate"] is not None]
