@@ -4,15 +4,18 @@
   A request head (request line and headers) must arrive whole within ``header_timeout`` seconds of the
   connection or of the previous response, and fit in ``max_header_bytes`` (else 431 and a close) with a
   request line of at most ``max_request_line`` bytes (414); a connection idle past that is closed (408
-  if it had sent part of a head). Past ``max_connections`` open connections, the one that has waited
-  longest for a request head is closed to make room, and a new one is refused (503, close) only when
-  every connection is in a request. uvicorn itself only times out a keep-alive connection after a
+  if it had sent part of a head). Past ``max_connections`` open connections (those in their TLS
+  handshake included), the one that has waited longest for a request head or for the end of its
+  handshake is closed to make room, and a new one is refused (503 and a close; a close during the
+  handshake) only when every connection is in a request. uvicorn itself only times out a keep-alive connection after a
   response, has no limit on the head with httptools, and its ``limit_concurrency`` answers 503 only to
   a connection that sends a request: idle sockets were never closed. A request body must arrive whole
   within ``body_timeout`` seconds of its head (else 408 and a close: uvicorn waits for a slow body
   forever).
 - :func:`serve`: uvicorn with that protocol, and a TLS handshake (``--tls-cert``) that must end within
-  ``handshake_timeout`` seconds.
+  ``handshake_timeout`` seconds and counts towards ``max_connections`` from the moment the connection
+  is accepted (asyncio's own TLS server hands a connection to the HTTP protocol only once its handshake
+  is done, so a flood of silent handshakes was never counted).
 - :class:`Guard`: an ASGI wrapper around the application. While the service is open (no token was ever
   added) it refuses a ``Host`` that is not the bound address (DNS rebinding: a web page whose name
   resolves to 127.0.0.1) and a cross-site ``Origin`` on requests that change something (a web page
@@ -27,6 +30,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import logging.handlers
@@ -70,12 +74,88 @@ def _raw_response(status: int, reason: str, detail: str) -> bytes:
             f"content-length: {len(body)}\r\nconnection: close\r\n\r\n").encode() + body
 
 
+class _Door:
+    """What ``max_connections`` counts, for one server (one event loop: no lock needed): uvicorn's set of HTTP
+    connections and the connections still in their TLS handshake, with the ones that wait (for a request
+    head, or for the end of the handshake) oldest first."""
+
+    def __init__(self, limits: Limits):
+        self.limits = limits
+        self.connections: set[Any] = set()  # uvicorn's server_state.connections, once a protocol exists
+        self.waiting: OrderedDict[Any, float] = OrderedDict()  # HTTP protocols waiting for a request head
+        self.handshaking: OrderedDict[Any, float] = OrderedDict()  # TLS protocols in their handshake
+
+    def over(self) -> bool:
+        return len(self.connections) + len(self.handshaking) > self.limits.max_connections
+
+    def close_longest_waiting(self) -> bool:
+        """Close the connection that has waited longest (for a head or a handshake); False if none waits."""
+        head = next(iter(self.waiting.items()), None)
+        shake = next(iter(self.handshaking.items()), None)
+        if head is None and shake is None:
+            return False
+        if shake is None or (head is not None and head[1] <= shake[1]):
+            head[0]._close_waiting()
+        else:
+            self.handshaking.pop(shake[0])
+            shake[0].raw.abort()  # its handshake fails (see _tls_gate)
+        return True
+
+
+def _tls_gate(loop: asyncio.AbstractEventLoop, make_http: Callable[[], Any], context, door: _Door, timeout: float):
+    """The protocol of an accepted TCP connection of a TLS server: the loop's own TLS protocol (what its TLS
+    server would make), counted by the door from the accept, not from the end of the handshake.
+
+    It makes room under the cap as an HTTP connection does (possibly closing itself when every other
+    connection is in a request), and leaves the door's handshakes when the handshake ends (the HTTP
+    protocol's ``connection_made``, see :func:`guarded_protocol`) or the connection is lost (a failed,
+    timed-out or evicted handshake)."""
+    http = make_http()
+    gate = _gate_class(loop)(loop, http, context, None, server_side=True, ssl_handshake_timeout=timeout)
+    gate.door, gate.raw, gate._app_protocol_ref, http._gate = door, None, http, gate
+    return gate
+
+
+@functools.cache
+def _gate_class_for(base: type) -> type:
+    class Gate(base):
+        def connection_made(self, transport) -> None:
+            self.raw = transport
+            door = self.door
+            door.connections = self._app_protocol_ref.connections
+            door.handshaking[self] = time.monotonic()
+            if door.over():
+                door.close_longest_waiting()  # possibly this one
+            super().connection_made(transport)
+
+        def connection_lost(self, exc) -> None:
+            self.door.handshaking.pop(self, None)
+            super().connection_lost(exc)
+
+    return Gate
+
+
+def _gate_class(loop: asyncio.AbstractEventLoop) -> type:
+    """:func:`_tls_gate`'s class over the TLS protocol the loop's own TLS servers use (uvloop has its own)."""
+    try:
+        import uvloop
+        from uvloop.loop import SSLProtocol as UvSSLProtocol
+    except ImportError:
+        uvloop = None
+    if uvloop is not None and isinstance(loop, uvloop.Loop):
+        return _gate_class_for(UvSSLProtocol)
+    from asyncio.sslproto import SSLProtocol
+
+    return _gate_class_for(SSLProtocol)
+
+
 def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
-    """uvicorn's httptools protocol with ``limits`` (a class for ``uvicorn.run(http=...)``)."""
+    """uvicorn's httptools protocol with ``limits`` (a class for ``uvicorn.run(http=...)``; its ``door`` is
+    what :func:`serve` shares with the TLS handshakes)."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-    # connections waiting for a request head, oldest first (one event loop: no lock needed)
-    waiting: OrderedDict[Any, float] = OrderedDict()
+    door = _Door(limits)
+    waiting = door.waiting  # connections waiting for a request head, oldest first
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer = None
@@ -83,18 +163,20 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
         _in_body = False
         _head_bytes = 0
         _too_big: tuple[int, str, str] | None = None
+        _gate = None  # a TLS connection's protocol (counted, and admitted, by the door since its accept)
 
         def connection_made(self, transport) -> None:
+            door.connections = self.connections
+            if self._gate is not None:  # its handshake is done: out of the door's handshakes, into uvicorn's set
+                door.handshaking.pop(self._gate, None)
             super().connection_made(transport)
-            if len(self.connections) > limits.max_connections:
-                victim = next(iter(waiting), None)
-                if victim is None:  # every other connection is in a request: refuse this one
-                    transport.write(_raw_response(503, "Service Unavailable",
-                                                  f"over {limits.max_connections} open connections"))
-                    transport.close()
-                    self.connections.discard(self)
-                    return
-                victim._close_waiting()
+            if self._gate is None and door.over() and not door.close_longest_waiting():
+                # every other connection is in a request: refuse this one
+                transport.write(_raw_response(503, "Service Unavailable",
+                                              f"over {limits.max_connections} open connections"))
+                transport.close()
+                self.connections.discard(self)
+                return
             self._await_head()
 
         def _await_head(self) -> None:
@@ -203,42 +285,50 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             self._body_done()
             super().connection_lost(exc)
 
+    GuardedHttpToolsProtocol.door = door
     return GuardedHttpToolsProtocol
 
 
 def serve(app, limits: Limits, **options: Any) -> None:
-    """``uvicorn.run(app, **options)`` with :func:`guarded_protocol` and a bounded TLS handshake.
+    """``uvicorn.run(app, **options)`` with :func:`guarded_protocol` and guarded TLS handshakes.
 
     uvicorn gives the event loop no handshake timeout (asyncio's default is 60 s) and cannot be told
-    one; the loop made here adds ``limits.handshake_timeout`` to every TLS server it creates. A
-    connection still in its handshake is not yet an HTTP connection (it is outside ``max_connections``):
-    this timeout is what bounds it."""
+    one, and asyncio's TLS server shows a connection to the HTTP protocol only once its handshake is
+    done. The loop made here serves every TLS server it creates as a plain TCP server whose protocol
+    (:func:`_tls_gate`: the loop's own TLS protocol, with the handshake bounded by
+    ``limits.handshake_timeout``) is counted from the accept and makes room for itself under
+    ``limits.max_connections`` as an HTTP connection does."""
     import sys
 
     import uvicorn
 
+    protocol = guarded_protocol(limits)
+
     class GuardedConfig(uvicorn.Config):
         def get_loop_factory(self):
             base = super().get_loop_factory()
-            return None if base is None else _handshake_bounded(base, limits.handshake_timeout)
+            return None if base is None else _tls_gated(base, protocol.door, limits.handshake_timeout)
 
-    server = uvicorn.Server(GuardedConfig(app, http=guarded_protocol(limits), **options))
+    server = uvicorn.Server(GuardedConfig(app, http=protocol, **options))
     server.run()
     if not server.started:
         sys.exit(3)  # uvicorn's STARTUP_FAILURE
 
 
-def _handshake_bounded(loop_factory: Callable[[], asyncio.AbstractEventLoop], timeout: float):
+def _tls_gated(loop_factory: Callable[[], asyncio.AbstractEventLoop], door: _Door, timeout: float):
     def factory() -> asyncio.AbstractEventLoop:
         loop = loop_factory()
         create_server = loop.create_server
 
-        async def bounded_create_server(*args, **kw):
-            if kw.get("ssl") is not None and kw.get("ssl_handshake_timeout") is None:
-                kw["ssl_handshake_timeout"] = timeout
-            return await create_server(*args, **kw)
+        async def gated_create_server(protocol_factory, *args, **kw):
+            context = kw.pop("ssl", None)
+            if context is None:
+                return await create_server(protocol_factory, *args, **kw)
+            kw.pop("ssl_handshake_timeout", None)
+            return await create_server(lambda: _tls_gate(loop, protocol_factory, context, door, timeout), *args,
+                                       **kw)
 
-        loop.create_server = bounded_create_server
+        loop.create_server = gated_create_server
         return loop
 
     return factory
