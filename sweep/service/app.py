@@ -8,7 +8,6 @@ a request in the database and wake the dispatcher (:mod:`sweep.service.dispatche
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import functools
 import gc
@@ -42,6 +41,7 @@ from sweep.service.config import ServiceConfig
 from sweep.service.db import ACTIVE, TERMINAL, Database
 from sweep.service.dispatcher import Dispatcher, fair_order
 from sweep.service.guard import one_line
+from sweep.service.summaries import BrokenProcessPool, SummaryProcess
 from sweep.spec import CampaignSpec, canonical_json, estimate_size, loads_spec_text, parse_spec, spec_hash
 
 __all__ = ["create_app", "ProblemError", "API_PREFIX"]
@@ -286,9 +286,10 @@ def create_app(config: ServiceConfig) -> FastAPI:
     json_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized campaigns
     summary_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized summary rows, per atlas version
     summary_flights: dict[tuple, asyncio.Future] = {}
-    # the summaries run in a thread of their own: never in the default pool that the dispatcher's store
-    # and database work uses (six summaries there held another user's first unit back by minutes)
-    summary_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-summary")
+    # the summaries run in a process of their own: never in the default pool that the dispatcher's store
+    # and database work uses (six summaries there held another user's first unit back by minutes), and
+    # never on the event loop's GIL (sweep.service.summaries)
+    summary_process = SummaryProcess(nice=config.worker_nice)
     streams: Counter[str] = Counter()  # user -> their open event streams
     stream_max_seconds = float(os.environ.get("SWEEP_SERVE_STREAM_MAX_SECONDS", config.stream_max_seconds))
     page_max_bytes = int(os.environ.get("SWEEP_SERVE_PAGE_MAX_BYTES", config.page_max_bytes))
@@ -312,7 +313,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
             yield
         finally:
             await dispatcher.stop()
-            summary_pool.shutdown(wait=False, cancel_futures=True)
+            summary_process.close()
             db.close()
 
     # no /docs or /redoc: their pages load JavaScript from a public CDN (unreachable offline, and code from
@@ -744,8 +745,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
         if body is None:
             flight = summary_flights.get((key, version))
             if flight is None:
-                loop = asyncio.get_running_loop()
-                flight = loop.run_in_executor(summary_pool, _summary_json, store, tol, version)
+                flight = asyncio.ensure_future(_summary_json(summary_process, store, tol, version))
                 summary_flights[(key, version)] = flight
                 flight.add_done_callback(lambda _: summary_flights.pop((key, version), None))
             body = await asyncio.shield(flight)
@@ -869,13 +869,15 @@ def create_app(config: ServiceConfig) -> FastAPI:
     return app
 
 
-def _summary_json(store: Path, tol: float | None, version: tuple) -> bytes:
-    from sweep.service.engine import summary_rows
-
-    t0 = time.perf_counter()
-    body = json.dumps(summary_rows(store, tol), allow_nan=False).encode()
-    log.info("summary of atlas %s (version %s, tol %s) computed in %.3f s", store.name[:12], version, tol,
-             time.perf_counter() - t0)
+async def _summary_json(process: SummaryProcess, store: Path, tol: float | None, version: tuple) -> bytes:
+    try:
+        body, seconds = await process.compute(store, tol)
+    except BrokenProcessPool:
+        log.warning("the summary process died computing the summary of atlas %s (a new one starts at the next "
+                    "summary)", store.name[:12])
+        raise ProblemError(503, "Summary unavailable", "the process computing summaries stopped; try again",
+                           headers={"Retry-After": "1"}) from None
+    log.info("summary of atlas %s (version %s, tol %s) computed in %.3f s", store.name[:12], version, tol, seconds)
     return body
 
 
