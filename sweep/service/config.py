@@ -41,7 +41,8 @@ class ServiceConfig:
     page_max_bytes: int = 1_000_000  # a page of `GET /campaigns` (and of events) stops at about this size
     cache_max_bytes: int = 32_000_000  # the serialized campaigns and summaries kept in memory
     # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
-    # in max_header_bytes; past max_connections the longest-idle connection is closed
+    # in max_header_bytes; past max_connections (TLS handshakes in progress included) the connection that has
+    # waited longest for a head or for the end of its handshake is closed
     header_timeout: float = 20.0
     body_timeout: float = 30.0  # a request body must arrive whole within this (256 kB: at least ~9 kB/s)
     handshake_timeout: float = 10.0  # a TLS handshake (--tls-cert) must end within this
