@@ -1,7 +1,7 @@
 """One user abuses the service, another uses it: p99 of `/health` and of the other user's campaign progress,
 quiet and under abuse.
 
-    python tests/benchmarks/bench_abuse.py [--seconds 20] [--summaries 6] [--streams 100] [--idle 300]
+    python tests/benchmarks/bench_abuse.py [--seconds 20] [--summaries 6] [--streams 100] [--idle 300] [--pin]
 
 One `sweep serve` (embedded cluster, 2 worker processes) on 127.0.0.1 in a temporary state directory,
 two tokens. ``mallory`` first computes a campaign of many (branch, gamma, h) rows (a costly `/summary`).
@@ -13,9 +13,15 @@ event streams open (`Accept: text/event-stream`; re-opened when the server ends 
 ``--idle`` idle TCP connections (re-opened when the server closes one). Everything is bounded: the
 counts above, the two phases, and a 600 s overall limit. Loopback only.
 
+With ``--pin``, the abuser's process runs on one core and everything else (this script and its probe,
+the service and the processes it starts: its cluster's workers, its summary process) on another
+(``os.sched_setaffinity``), so that the abuser's own client work does not take the service's core: on a
+2-core machine the unpinned figure mixes the wait for a core with the work the abuse adds to the service.
+
 Prints one JSON object: p50/p99 of each probe in each phase, the ratios abused/quiet (target: p99
 within 2x), and what the abuser got (summaries answered, streams refused, idle connections the server
-closed), and the CPU share of the service and of the abuser.
+closed), the CPU share (of one core) of the service, of the processes it started and of the abuser,
+the cores used, and the load average at the start and at the end.
 The caps on summaries and streams per user belong to the service; this script only measures.
 """
 
@@ -58,7 +64,10 @@ def victim_spec(cells: int = 12) -> dict:
 
 
 def _abuse(port: int, token: str, cid: str, stream_cid: str, summaries: int, streams: int, idle: int,
-           seconds: float, ready, out) -> None:
+           seconds: float, ready, out, core: int | None = None) -> None:
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+
     async def main():
         deadline = time.monotonic() + seconds
         stats = {"summaries_answered": 0, "summary_status": {}, "streams_opened": 0, "streams_refused": 0,
@@ -144,14 +153,25 @@ def probe(svc: Service, token: str, cid: str, seconds: float) -> dict[str, np.nd
     return {k: np.asarray(v) for k, v in lat.items()}
 
 
-def _with_cpu(run, *procs: psutil.Process):
-    """``run()`` and the CPU time of each of ``procs`` meanwhile, as a share of one core."""
-    before = [p.cpu_times() for p in procs]
+def _cpu_seconds(procs: list[psutil.Process]) -> float:
+    total = 0.0
+    for p in procs:
+        try:
+            t = p.cpu_times()
+        except psutil.Error:
+            continue
+        total += t.user + t.system
+    return total
+
+
+def _with_cpu(run, *groups: list[psutil.Process]):
+    """``run()`` and the CPU time of each group of processes meanwhile, as a share of one core (a process
+    that ends meanwhile is counted up to its last reading: none of these should)."""
+    before = [_cpu_seconds(g) for g in groups]
     t0 = time.monotonic()
     value = run()
     wall = time.monotonic() - t0
-    return value, [round((a.user + a.system - b.user - b.system) / wall, 3)
-                   for a, b in zip((p.cpu_times() for p in procs), before)]
+    return value, [round((_cpu_seconds(g) - b) / wall, 3) for g, b in zip(groups, before)]
 
 
 def _stats(a: np.ndarray) -> dict[str, float]:
@@ -165,10 +185,19 @@ def main() -> None:
     ap.add_argument("--summaries", type=int, default=6)
     ap.add_argument("--streams", type=int, default=100)
     ap.add_argument("--idle", type=int, default=300)
+    ap.add_argument("--pin", action="store_true", help="the abuser on one core, the service and the probe on another")
     args = ap.parse_args()
     if args.summaries + args.streams + args.idle > 2000 or args.seconds > 120:
         raise SystemExit("bounded: at most 2000 connections and 120 s per phase")
     t_start = time.monotonic()
+    load_start = os.getloadavg()
+    cores = sorted(os.sched_getaffinity(0))
+    service_core = abuser_core = None
+    if args.pin:
+        if len(cores) < 2:
+            raise SystemExit("--pin needs two cores")
+        service_core, abuser_core = cores[0], cores[1]
+        os.sched_setaffinity(0, {service_core})  # this process, and the service and its children it starts
     with tempfile.TemporaryDirectory() as tmp:
         state = Path(tmp) / "state"
         mallory, bob = add_token(state, "mallory"), add_token(state, "bob")
@@ -192,17 +221,18 @@ def main() -> None:
                 r.raise_for_status()
                 cid = r.json()["id"]
             service = psutil.Process(svc.proc.pid)
-            quiet, quiet_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), service)
+            started = service.children(recursive=True)  # its cluster, its summary process
+            quiet, quiet_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), [service], started)
             ctx = mp.get_context("spawn")
             ready, out = ctx.Event(), ctx.Queue()
             proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, stream_cid, args.summaries, args.streams,
-                                                    args.idle, args.seconds + 5, ready, out))
+                                                    args.idle, args.seconds + 5, ready, out, abuser_core))
             proc.start()
             if not ready.wait(60):
                 raise RuntimeError("the abuser did not start")
             time.sleep(2)  # let it open its connections
-            abused, abused_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), service,
-                                           psutil.Process(proc.pid))
+            abused, abused_cpu = _with_cpu(lambda: probe(svc, bob, cid, args.seconds), [service], started,
+                                           [psutil.Process(proc.pid)])
             abuse_stats = out.get(timeout=120)
             proc.join(timeout=30)
             with svc.client(bob) as b:
@@ -220,10 +250,13 @@ def main() -> None:
     # share of one core: the service process when quiet; the service and the abuser when abused (a
     # service far from 1.0 is not saturated: its tail is the wait for a core on a busy machine)
     result["cpu_share"] = {"service_quiet": quiet_cpu[0], "service_abused": abused_cpu[0],
-                           "abuser": abused_cpu[1]}
+                           "service_children_quiet": quiet_cpu[1], "service_children_abused": abused_cpu[1],
+                           "abuser": abused_cpu[2]}
+    result["cores"] = {"available": cores, "pinned": bool(args.pin), "service_and_probe": service_core,
+                       "abuser": abuser_core}
     result["target_p99_ratio"] = 2.0
     result["within_target"] = all(result[n]["p99_ratio"] <= 2.0 for n in ("health", "progress"))
-    result["load_average"] = os.getloadavg()
+    result["load_average"] = {"start": load_start, "end": os.getloadavg()}
     print(json.dumps(result, indent=1))
 
 
