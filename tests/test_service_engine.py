@@ -1,7 +1,11 @@
 """The service's asynchronous driver on a real (in-process, asynchronous) dask cluster: a cancel stops
 submitting and, past the cancel timeout, cancels the units in flight, which then never commit; an abort
-returns at once; neither marks anything failed; a full run commits every unit. Through the API: a cancel of
-units that run far longer than `--cancel-timeout` ends within the timeout."""
+returns at once; neither marks anything failed; a full run commits every unit. Through the API: a cancel
+reaches ``cancelled`` while the units it abandons are still running, and they commit nothing afterwards.
+
+The units in flight are held by a :class:`tests.unit_gate.UnitGate` (files, not a clock): the tests know
+which units run, that none can finish behind their back, and when their threads have ended, and only then
+assert that nothing was committed."""
 
 from __future__ import annotations
 
@@ -16,42 +20,42 @@ from sweep.plan import DONE, FAILED, make_plan
 from sweep.service.engine import drive
 from sweep.spec import parse_spec
 from tests.test_service_support import tiny_spec
+from tests.unit_gate import UnitGate
 
 pytestmark = [pytest.mark.cluster, pytest.mark.filterwarnings("ignore:Port .* is already in use:UserWarning")]
 
 
-def slow_spec(path) -> dict:
-    spec = tiny_spec(cells=40, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
-                                                                                  "num": 20})
-    spec["run"].update(c1_per_unit=4, store=str(path))  # 4 units of about a second each
+def gated_spec(path) -> dict:
+    """8 units of 12 points (2 branches x 4 c1 blocks): each takes a moment; the gate holds them."""
+    spec = tiny_spec(cells=10, c1={"start": 0.15, "stop": 0.75, "num": 8})
+    spec["run"].update(c1_per_unit=2, store=str(path))
     return spec
 
 
-def long_spec(path, cells: int = 40) -> dict:
-    """2 units of 160 points (79 sites by default, a few seconds each): far longer than a 0.2 s cancel timeout."""
-    spec = tiny_spec(cells=cells, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
-                                                                                   "num": 40}, branch=-1)
-    spec["run"].update(c1_per_unit=4, store=str(path))
-    return spec
+async def _worker_state(client) -> tuple[int, int]:
+    """(tasks whose thread still runs, cancelled ones included: dask cannot stop a running thread; tasks
+    queued on the workers, waiting for a thread)."""
+    def count(dask_worker) -> tuple[int, int]:
+        queued = sum(1 for ts in dask_worker.state.tasks.values() if ts.state in ("ready", "constrained", "waiting",
+                                                                                   "fetch", "flight"))
+        return dask_worker.state.executing_count, queued
+
+    per_worker = (await client.run(count)).values()
+    return sum(e for e, _ in per_worker), sum(q for _, q in per_worker)
 
 
-def _executing_count(dask_worker) -> int:
-    """Tasks whose thread still runs on this worker, cancelled ones included (dask cannot stop a running task)."""
-    return dask_worker.state.executing_count
-
-
-async def _executing(client) -> int:
-    return sum((await client.run(_executing_count)).values())
-
-
-async def _until(predicate, what: str, timeout: float = 600):
+async def _until(predicate, what: str, timeout: float = 300):
     """Await an async predicate (an event on the cluster); the timeout is a guard only, never the gate."""
     t0 = time.monotonic()
     while not (value := await predicate()):
         if time.monotonic() - t0 > timeout:
             raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(0.05)
     return value
+
+
+async def _quiet(client) -> bool:
+    return await _worker_state(client) == (0, 0)
 
 
 async def _with_client(body):
@@ -62,103 +66,115 @@ async def _with_client(body):
         return await body(client)
 
 
-def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path):
-    path = tmp_path / "atlas.zarr"
-    spec = parse_spec(long_spec(path))
-    plan = make_plan(spec)
+def _abandon(gate: UnitGate, plan, path, signal: str, cancel_timeout: float):
+    """Start ``drive`` with every unit held, set ``stop`` or ``abort`` once both threads run a unit, and return
+    (the outcome, the held units, what was started, finished and committed when it returned); then release the
+    held units (by name: any other unit would stay held) and wait, by the gate's files, until their threads
+    have ended and the workers are idle."""
+    spec = parse_spec(gated_spec(path))
 
     async def body(client):
-        stop, abort = asyncio.Event(), asyncio.Event()
-        prepared = asyncio.Event()
-        task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=0.2,
-                                         on_prepared=lambda counts: prepared.set()))
-        await asyncio.wait_for(prepared.wait(), 60)
-        await _until(lambda: _executing(client), "a unit in flight")
-        stop.set()
+        events = {"stop": asyncio.Event(), "abort": asyncio.Event()}
+        task = asyncio.create_task(drive(spec, path, client, stop=events["stop"], abort=events["abort"],
+                                         cancel_timeout=cancel_timeout))
+        held = await asyncio.to_thread(gate.wait_started, 2)  # both threads hold a unit; the rest wait for one
+        events[signal].set()
         outcome = await task
-        # returned past the cancel timeout while the cancelled units still run: it did not wait for them
-        running_at_return = await _executing(client)
-        at_return = int((st_store.scan(plan, path).states == DONE).sum())
-        # the cancelled tasks' threads run on: once they are all done, they must not have committed
-        await _until(lambda: _zero(client), "the abandoned units' threads to finish")
-        return outcome, running_at_return, at_return
+        at_return = (set(gate.started()), gate.finished(), int((st_store.scan(plan, path).states == DONE).sum()))
+        # nothing else may start once the threads are free: the abandoned units left the workers' queues
+        await _until(lambda: _no_queue(client), "the cancelled units to leave the workers' queue")
+        for name in held:
+            gate.release(name)
+        finished = await asyncio.to_thread(gate.wait_finished, held)
+        await _until(lambda: _quiet(client), "the workers to be idle")
+        return outcome, held, at_return, finished
 
-    outcome, running_at_return, at_return = asyncio.run(_with_client(body))
-    assert outcome.kind == "stopped" and outcome.units_left > 0
-    assert running_at_return > 0
+    return asyncio.run(_with_client(body))
+
+
+async def _no_queue(client) -> bool:
+    return (await _worker_state(client))[1] == 0
+
+
+def test_cancel_timeout_cancels_in_flight_units_which_never_commit(tmp_path, monkeypatch):
+    gate = UnitGate(tmp_path / "gate")
+    gate.install(monkeypatch)
+    path = tmp_path / "atlas.zarr"
+    plan = make_plan(parse_spec(gated_spec(path)))
+    outcome, held, (started, finished_then, done_then), finished = _abandon(gate, plan, path, "stop", 0.2)
+    assert outcome.kind == "stopped" and outcome.units_left == plan.n_units and outcome.units_computed == 0
+    # it returned past the cancel timeout while the held units still ran: it did not wait for them
+    assert started == held and len(held) == 2 and finished_then == {} and done_then == 0
+    # their threads ran on once released, and ended; the run's lock was gone, so their commits were refused
+    assert set(finished) == held and set(gate.started()) == held
+    assert all(v.startswith("StaleRunError") for v in finished.values()), finished
     states = st_store.scan(plan, path).states
     assert not np.any(states == FAILED)
-    assert int((states == DONE).sum()) == at_return == outcome.units_computed == 0
+    assert int((states == DONE).sum()) == 0
 
 
-async def _zero(client) -> bool:
-    return await _executing(client) == 0
-
-
-@pytest.mark.slow  # units of ~15 s each
-def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path):
+def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path, monkeypatch):
+    gate = UnitGate(tmp_path / "gate")
+    gate.install(monkeypatch)
     path = tmp_path / "atlas.zarr"
-    spec = parse_spec(slow_spec(path))
+    spec = parse_spec(gated_spec(path))
     plan = make_plan(spec)
+    # a cancel timeout far beyond the test: an abort does not wait for it, nor for the units
+    first, held, (started, finished_then, done_then), finished = _abandon(gate, plan, path, "abort", 3600)
+    assert first.kind == "lost" and started == held and finished_then == {} and done_then == 0
+    assert set(finished) == held and set(gate.started()) == held
+    assert all(v.startswith("StaleRunError") for v in finished.values()), finished
+    assert int((st_store.scan(plan, path).states == DONE).sum()) == 0
 
-    async def body(client):
-        stop, abort = asyncio.Event(), asyncio.Event()
-        prepared = asyncio.Event()
-        task = asyncio.create_task(drive(spec, path, client, stop=stop, abort=abort, cancel_timeout=60,
-                                         on_prepared=lambda counts: prepared.set()))
-        await asyncio.wait_for(prepared.wait(), 60)
-        await _until(lambda: _executing(client), "a unit in flight")
-        abort.set()
-        first = await task
-        done_at_abort = int((st_store.scan(plan, path).states == DONE).sum())
-        await _until(lambda: _zero(client), "the abandoned units' threads to finish")  # (they cannot commit)
-        assert int((st_store.scan(plan, path).states == DONE).sum()) == done_at_abort
+    gate.release()  # every unit goes through now
+
+    async def second_run(client):
         seen = []
-        second = await drive(spec, path, client, stop=asyncio.Event(), abort=asyncio.Event(), cancel_timeout=60,
-                             on_unit=lambda res, counts: seen.append((res.unit.name, counts["units_done"])))
-        return first, done_at_abort, second, seen
+        outcome = await drive(spec, path, client, stop=asyncio.Event(), abort=asyncio.Event(), cancel_timeout=60,
+                              on_unit=lambda res, counts: seen.append((res.unit.name, counts["units_done"])))
+        return outcome, seen
 
-    first, done_at_abort, second, seen = asyncio.run(_with_client(body))
-    assert first.kind == "lost" and done_at_abort < plan.n_units  # it returned without waiting for the run
-    assert second.kind == "complete" and second.units_computed == len(seen)
-    assert [done for _, done in seen] == list(range(plan.n_units - len(seen) + 1, plan.n_units + 1))
+    second, seen = asyncio.run(_with_client(second_run))
+    assert second.kind == "complete" and second.units_computed == len(seen) == plan.n_units
+    assert [done for _, done in seen] == list(range(1, plan.n_units + 1))
+    assert sorted(name for name, _ in seen) == sorted(u.name for u in plan.units())
+    assert set(gate.finished().values()) == {"committed"}
     assert np.all(st_store.scan(plan, path).states == DONE)
 
 
-@pytest.mark.slow  # units of ~15 s each
-def test_cancel_through_the_api_is_bounded_by_the_cancel_timeout(tmp_path):
-    """A running campaign whose units take far longer than ``--cancel-timeout``: POST .../cancel reaches
-    ``cancelled`` within the timeout (plus bookkeeping), not when the units would have finished, and the
-    abandoned units commit nothing afterwards."""
+def test_cancel_through_the_api_does_not_wait_for_the_units(tmp_path):
+    """A running campaign whose units are held in the embedded cluster's workers: POST .../cancel reaches
+    ``cancelled`` (past ``--cancel-timeout``) while they are still held, not when they finish; released, they
+    run to their end and commit nothing (the atlas's status chunks and the campaign's unit rows)."""
     from tests.test_service_support import Service, add_token, committed_units, events, wait_state
 
     state = tmp_path / "state"
     token = add_token(state, "alice")
-    timeout = 2.0
-    spec = tiny_spec(cells=240, c1={"start": 0.15, "stop": 0.75, "num": 8}, omega={"start": -0.1, "stop": 0.6,
-                                                                                   "num": 40}, branch=-1)
-    spec["run"]["c1_per_unit"] = 4  # 2 units of 160 points at 479 sites: far longer than the timeout
-    svc = Service(state, "--workers", "2", "--cancel-timeout", str(timeout))
+    gate = UnitGate(tmp_path / "gate")
+    spec = gated_spec("unused")
+    del spec["run"]["store"]
+    svc = Service(state, "--workers", "2", "--cancel-timeout", "0.5", env=gate.env())
     try:
-        svc.start()
+        svc.start(timeout=300)  # the workers start at nice 10 on a loaded machine
         with svc.client(token) as c:
             r = c.post("/campaigns", json=spec)
             assert r.status_code == 201, r.text
             cid = r.json()["id"]
-            wait_state(c, cid, "running", timeout=60)
-            time.sleep(1.0)  # both units are running on the workers
-            t0 = time.monotonic()
+            held = gate.wait_started(2)  # one unit per worker, held there
             assert c.post(f"/campaigns/{cid}/cancel").status_code == 202
-            camp = wait_state(c, cid, ("cancelled", "succeeded"), timeout=60)
-            seconds = time.monotonic() - t0
+            camp = wait_state(c, cid, ("cancelled", "succeeded"), timeout=120)
             assert camp["state"] == "cancelled"
-            assert seconds < timeout + 3, f"the cancel took {seconds:.1f} s with a {timeout} s timeout"
+            assert gate.finished() == {}, "the cancel waited for the units"
             evs = events(c, cid)
             assert [e["data"]["state"] for e in evs if e["type"] == "state"] == ["running", "cancelling", "cancelled"]
-            assert not [e for e in evs if e["type"] == "unit"], "a unit finished before the cancel: too fast a spec"
             store = c.get(f"/campaigns/{cid}/atlas").json()["path"]
-            time.sleep(4)  # the abandoned tasks run on in the workers; the lock is gone, so they must not commit
+            for name in held:  # by name: a unit that started later (it cannot, it was cancelled) stays held
+                gate.release(name)
+            finished = gate.wait_finished(held)  # their threads have ended: no commit of theirs can come later
+            assert all(v.startswith("StaleRunError") for v in finished.values()), finished
             assert committed_units(spec, store) == set()
-            assert camp["progress"]["units_done"] == 0
+            camp = c.get(f"/campaigns/{cid}").json()
+            assert camp["state"] == "cancelled" and camp["progress"]["units_done"] == 0
+            assert not [e for e in events(c, cid) if e["type"] == "unit"]
     finally:
         svc.stop()
