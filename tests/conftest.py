@@ -1,4 +1,4 @@
-"""Shared fixtures: small campaign specs, subprocess helpers, free ports, real dask processes."""
+"""Shared fixtures: small campaign specs, subprocess helpers, real dask processes (ports: tests/ports.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import copy
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -58,12 +57,6 @@ def sweep_cmd(*args: str) -> list[str]:
 def run_sweep(*args: str, cwd=None, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(sweep_cmd(*args), cwd=cwd, env=child_env(), capture_output=True, text=True,
                           timeout=timeout)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def reference_atlas(spec: dict) -> dict[str, np.ndarray]:
@@ -147,6 +140,16 @@ def advance_until(proc: subprocess.Popen, predicate, what: str, timeout: float =
         time.sleep(min(max(0.02, cost), 0.2))
 
 
+@pytest.fixture
+def dead_port() -> int:
+    """A port of 127.0.0.1 where nothing answers, and that nothing else can bind, for the test's life (a
+    scheduler address that is down: :func:`tests.ports.refused_port`)."""
+    from tests.ports import refused_port
+
+    with refused_port() as port:
+        yield port
+
+
 def importorskip_unless_ci(name: str):
     """``pytest.importorskip`` locally; under CI=true a missing extra is an error, never a silent skip."""
     import importlib
@@ -160,10 +163,10 @@ def importorskip_unless_ci(name: str):
 
 
 def _scheduler_address(sched_file: Path) -> str | None:
-    try:
-        return json.loads(sched_file.read_text())["address"]
-    except (OSError, ValueError, KeyError):
-        return None
+    """The address in a scheduler file, None while it is not written (:func:`tests.ports.scheduler_file_address`)."""
+    from tests.ports import scheduler_file_address
+
+    return scheduler_file_address(sched_file)
 
 
 @pytest.fixture

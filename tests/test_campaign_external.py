@@ -34,7 +34,7 @@ def test_run_on_an_external_scheduler(dask_processes, small_spec, tmp_path):
 def test_unreachable_scheduler_is_a_clear_error():
     from sweep.errors import ClusterError
     from sweep.runner import _connect
-    from tests.conftest import free_port
+    from tests.ports import refused_port
 
-    with pytest.raises(ClusterError, match="could not reach the dask scheduler"):
-        _connect(f"tcp://127.0.0.1:{free_port()}", timeout=2)
+    with refused_port() as port, pytest.raises(ClusterError, match="could not reach the dask scheduler"):
+        _connect(f"tcp://127.0.0.1:{port}", timeout=2)

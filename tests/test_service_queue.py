@@ -16,12 +16,12 @@ import sys
 
 import pytest
 
+from tests.ports import refused_port
 from tests.test_service_support import (
     Service,
     add_token,
     child_env,
     events,
-    free_port,
     sweep,
     tiny_spec,
     wait_for,
@@ -36,14 +36,15 @@ def held(tmp_path_factory):
     state = tmp_path_factory.mktemp("held-state")
     users = ["u1", "u2", "u3", "u4", "u5", "u6", "u7"]
     tokens = {u: add_token(state, u) for u in users}
-    service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-running", "0",
-                      "--user-max-queued", str(USER_MAX_QUEUED))
-    service.tokens = tokens
-    try:
-        service.start(connected=False)
-        yield service
-    finally:
-        service.stop()
+    with refused_port() as dead:  # the scheduler's address: nothing answers there for the module's life
+        service = Service(state, "--scheduler", f"tcp://127.0.0.1:{dead}", "--max-running", "0",
+                          "--user-max-queued", str(USER_MAX_QUEUED))
+        service.tokens = tokens
+        try:
+            service.start(connected=False)
+            yield service
+        finally:
+            service.stop()
 
 
 def test_health_says_the_scheduler_is_lost(held):
@@ -144,7 +145,7 @@ def test_queue_survives_a_restart_without_gaps(held):
 
 def test_non_loopback_bind_needs_a_token(tmp_path):
     # behind a TLS proxy (so plain HTTP is not the reason): still refused while no token exists
-    r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", str(free_port()),
+    r = sweep("serve", "--state", os.fspath(tmp_path / "fresh"), "--host", "0.0.0.0", "--port", "0",
               "--behind-tls-proxy")
     assert r.returncode == 2 and "refusing to bind" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 

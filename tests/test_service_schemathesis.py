@@ -16,7 +16,8 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from tests.test_service_support import Service, add_token, free_port, tiny_spec
+from tests.ports import refused_port
+from tests.test_service_support import Service, add_token, tiny_spec
 
 
 @schemathesis.serializer("application/toml")
@@ -36,14 +37,15 @@ def fuzz_service(tmp_path_factory):
     state = tmp_path_factory.mktemp("fuzz-state")
     token = add_token(state, "fuzz")
     # nothing computes (the scheduler is unreachable): generated specs only queue, up to the caps
-    service = Service(state, "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-points", "2000",
-                      "--max-cells", "40", "--user-max-queued", "5")  # 9 cells x the verdict's 4
-    service.token = token
-    try:
-        service.start(connected=False)
-        yield service
-    finally:
-        service.stop()
+    with refused_port() as dead:  # the scheduler's address: nothing answers there for the module's life
+        service = Service(state, "--scheduler", f"tcp://127.0.0.1:{dead}", "--max-points", "2000",
+                          "--max-cells", "40", "--user-max-queued", "5")  # 9 cells x the verdict's 4
+        service.token = token
+        try:
+            service.start(connected=False)
+            yield service
+        finally:
+            service.stop()
 
 
 @pytest.fixture(scope="module")

@@ -23,12 +23,12 @@ import httpx
 import psutil
 import pytest
 
+from tests.ports import refused_port, uvicorn_port
 from tests.test_service_security_perimeter import _self_signed
 from tests.test_service_support import (
     Service,
     add_token,
     child_env,
-    free_port,
     stop_process,
     sweep,
     tiny_spec,
@@ -49,10 +49,12 @@ class TlsService:
         self.args = args
 
     def __enter__(self) -> TlsService:
+        self._held = contextlib.ExitStack()
+        dead = self._held.enter_context(refused_port())  # a scheduler address where nothing answers
         log = open(self.log_path, "w")
         self.proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(self.state),
                                       "--port", "0", "--tls-cert", os.fspath(self.cert), "--tls-key",
-                                      os.fspath(self.key), "--scheduler", f"tls://127.0.0.1:{free_port()}",
+                                      os.fspath(self.key), "--scheduler", f"tls://127.0.0.1:{dead}",
                                       *self.args], stdout=log, stderr=subprocess.STDOUT, env=child_env(),
                                      start_new_session=True)
         log.close()
@@ -60,9 +62,8 @@ class TlsService:
         while True:
             assert self.proc.poll() is None, self.log_path.read_text()[-3000:]
             assert time.monotonic() - t0 < 180, "no TLS service after 180 s"
-            found = re.search(r"Uvicorn running on https://127\.0\.0\.1:(\d+)", self.log_path.read_text())
-            if found:
-                self.port = int(found.group(1))
+            self.port = uvicorn_port(self.log_path.read_text(), scheme="https")
+            if self.port is not None:
                 try:
                     httpx.get(f"https://127.0.0.1:{self.port}/v1/health", verify=self.context(), timeout=5)
                     return self
@@ -72,6 +73,7 @@ class TlsService:
 
     def __exit__(self, *exc) -> None:
         stop_process(self.proc)
+        self._held.close()
 
     def context(self) -> ssl.SSLContext:
         return ssl.create_default_context(cafile=os.fspath(self.cert))
@@ -162,9 +164,9 @@ def test_a_slow_body_gets_408_and_a_close(tls_svc):
                      timeout=30).status_code == 200
 
 
-def test_a_slow_body_over_plain_http(tmp_path):
+def test_a_slow_body_over_plain_http(tmp_path, dead_port):
     """The same bound without TLS (the path of every loopback service)."""
-    svc = Service(tmp_path / "state", "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--body-timeout",
+    svc = Service(tmp_path / "state", "--scheduler", f"tcp://127.0.0.1:{dead_port}", "--body-timeout",
                   str(BODY_TIMEOUT), "--header-timeout", str(HEADER_TIMEOUT))
     try:
         svc.start(connected=False, timeout=180)
@@ -183,10 +185,10 @@ def test_a_slow_body_over_plain_http(tmp_path):
 PAGE_MAX_BYTES = 1500
 
 
-def test_event_pages_are_bounded_by_bytes(tmp_path):
+def test_event_pages_are_bounded_by_bytes(tmp_path, dead_port):
     # a queued campaign (the queue is held, no cluster) whose events are its submission and 40 changes of
     # priority, each a real event of the database
-    svc = Service(tmp_path / "state", "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-running", "0",
+    svc = Service(tmp_path / "state", "--scheduler", f"tcp://127.0.0.1:{dead_port}", "--max-running", "0",
                   env={"SWEEP_SERVE_PAGE_MAX_BYTES": str(PAGE_MAX_BYTES)})
     try:
         svc.start(connected=False, timeout=180)
@@ -261,7 +263,7 @@ def test_behind_tls_proxy_forms_and_refusals(tmp_path):
     assert r.returncode == 2 and "--tls-cert" in r.stderr and "--behind-tls-proxy" in r.stderr, r.stderr[-1000:]
 
 
-def test_behind_tls_proxy_serves_on_the_interface_address(tmp_path):
+def test_behind_tls_proxy_serves_on_the_interface_address(tmp_path, dead_port):
     """Bounded: one service on this host's own interface address for a few requests, a token required, no
     cluster; the requests come from this host."""
     address = _interface_address()
@@ -274,7 +276,7 @@ def test_behind_tls_proxy_serves_on_the_interface_address(tmp_path):
     log = open(tmp_path / "serve.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(state), "--host",
                              address, "--port", "0", "--behind-tls-proxy", "--scheduler",
-                             f"tcp://127.0.0.1:{free_port()}"], stdout=log, stderr=subprocess.STDOUT,
+                             f"tcp://127.0.0.1:{dead_port}"], stdout=log, stderr=subprocess.STDOUT,
                             env=child_env(), start_new_session=True)
     log.close()
     try:

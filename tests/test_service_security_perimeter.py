@@ -24,14 +24,16 @@ import httpx
 import psutil
 import pytest
 
+from tests.ports import uvicorn_port
 from tests.test_service_support import (
     Service,
     add_token,
     child_env,
-    free_port,
     stop_process,
     sweep,
     tiny_spec,
+    unreachable_scheduler,
+    wait_for,
     wait_state,
 )
 
@@ -290,49 +292,51 @@ def test_tls_service_and_what_a_token_shows(tmp_path):
     admin = add_token(state, "root", admin=True)
     user = add_token(state, "alice")
     cert, key = _self_signed(tmp_path)
-    port = free_port()
     log = open(tmp_path / "serve.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(state), "--port",
-                             str(port), "--tls-cert", os.fspath(cert), "--tls-key", os.fspath(key),
-                             # no cluster needed here: a scheduler address nobody listens on (the service says
-                             # "degraded" and answers)
-                             "--scheduler", f"tls://127.0.0.1:{free_port()}"],
-                            stdout=log, stderr=subprocess.STDOUT, env=child_env(), start_new_session=True)
-    url = f"https://127.0.0.1:{port}/v1"
-    try:
-        with httpx.Client(base_url=url, verify=ssl.create_default_context(cafile=os.fspath(cert)), timeout=30) as c:
-            t0 = time.monotonic()
-            while True:
-                assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
-                assert time.monotonic() - t0 < 120, "no TLS service after 120 s"
-                try:
-                    h = c.get("/health").json()
-                    break
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.3)
-            assert h["scheduler"]["address"] is None
-            assert c.get("/health", headers={"Authorization": f"Bearer {user}"}).json()["scheduler"]["address"] \
-                is None
-            shown = c.get("/health", headers={"Authorization": f"Bearer {admin}"}).json()["scheduler"]["address"]
-            assert shown.startswith("tls://")
-            assert c.get("/campaigns").status_code == 401
-            assert c.get("/campaigns", headers={"Authorization": f"Bearer {user}"}).status_code == 200
-            assert c.get("/version").json()["packages"] == {}
-            assert "numpy" in c.get("/version", headers={"Authorization": f"Bearer {user}"}).json()["packages"]
-        # plain HTTP to the TLS port gets no answer
-        with pytest.raises(httpx.HTTPError):
-            httpx.get(f"http://127.0.0.1:{port}/v1/health", timeout=10)
-    finally:
-        stop_process(proc)
-        log.close()
+    # no cluster needed here: a scheduler address nobody listens on (the service says "degraded" and answers)
+    with unreachable_scheduler("tls") as scheduler:
+        proc = subprocess.Popen([sys.executable, "-m", "sweep.cli", "serve", "--state", os.fspath(state), "--port", "0",
+                                 "--tls-cert", os.fspath(cert), "--tls-key", os.fspath(key), "--scheduler",
+                                 scheduler], stdout=log, stderr=subprocess.STDOUT, env=child_env(),
+                                start_new_session=True)
+        try:
+            port = wait_for(lambda: uvicorn_port((tmp_path / "serve.log").read_text(), scheme="https")
+                            or proc.poll() is not None, lambda got: got, 120)
+            assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
+            url = f"https://127.0.0.1:{port}/v1"
+            with httpx.Client(base_url=url, verify=ssl.create_default_context(cafile=os.fspath(cert)), timeout=30) as c:
+                t0 = time.monotonic()
+                while True:
+                    assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
+                    assert time.monotonic() - t0 < 120, "no TLS service after 120 s"
+                    try:
+                        h = c.get("/health").json()
+                        break
+                    except httpx.HTTPError:
+                        pass
+                    time.sleep(0.3)
+                assert h["scheduler"]["address"] is None
+                assert c.get("/health", headers={"Authorization": f"Bearer {user}"}).json()["scheduler"]["address"] \
+                    is None
+                shown = c.get("/health", headers={"Authorization": f"Bearer {admin}"}).json()["scheduler"]["address"]
+                assert shown.startswith("tls://")
+                assert c.get("/campaigns").status_code == 401
+                assert c.get("/campaigns", headers={"Authorization": f"Bearer {user}"}).status_code == 200
+                assert c.get("/version").json()["packages"] == {}
+                assert "numpy" in c.get("/version", headers={"Authorization": f"Bearer {user}"}).json()["packages"]
+            # plain HTTP to the TLS port gets no answer
+            with pytest.raises(httpx.HTTPError):
+                httpx.get(f"http://127.0.0.1:{port}/v1/health", timeout=10)
+        finally:
+            stop_process(proc)
+            log.close()
 
 
 def test_non_loopback_bind_needs_tls_or_a_proxy(tmp_path):
     state = tmp_path / "state"
     add_token(state, "alice")
     # 192.0.2.1 (TEST-NET-1) is never an address of this machine: nothing could listen even if the check failed
-    r = sweep("serve", "--state", os.fspath(state), "--host", "192.0.2.1", "--port", str(free_port()), timeout=120)
+    r = sweep("serve", "--state", os.fspath(state), "--host", "192.0.2.1", "--port", "0", timeout=120)
     assert r.returncode == 2, r.stderr[-2000:]
     assert "--tls-cert" in r.stderr and "--behind-tls-proxy" in r.stderr
     r = sweep("serve", "--state", os.fspath(state), "--tls-cert", os.fspath(tmp_path / "cert.pem"), timeout=120)

@@ -13,7 +13,8 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from tests.test_service_support import Service, child_env, free_port, kill_group
+from tests.ports import scheduler_file_address
+from tests.test_service_support import Service, child_env, kill_group, wait_for
 
 
 class EnvService(Service):
@@ -26,15 +27,25 @@ class EnvService(Service):
 
 @contextlib.contextmanager
 def dask_cluster(directory: Path, workers: int = 2) -> Iterator[str]:
-    """A `dask scheduler` and ``workers`` single-threaded `dask worker --no-nanny` processes on 127.0.0.1."""
+    """A `dask scheduler` and ``workers`` single-threaded `dask worker --no-nanny` processes on 127.0.0.1.
+
+    The scheduler binds port 0 and writes the address it got into its scheduler file."""
     directory.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
     dask = Path(sys.executable).parent / "dask"
     log = open(directory / "dask.log", "w")
-    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--dashboard-address", "127.0.0.1:0", "--no-show"], env=child_env(), stdout=log,
-                              stderr=subprocess.STDOUT, start_new_session=True)]
+    sched_file = directory / "scheduler.json"
+    sched_file.unlink(missing_ok=True)
+    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file",
+                               str(sched_file), "--dashboard-address", "127.0.0.1:0", "--no-show"], env=child_env(),
+                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)]
+    try:
+        address = wait_for(lambda: scheduler_file_address(sched_file) or procs[0].poll() is not None,
+                           lambda got: got, 240)
+        assert isinstance(address, str), f"the dask scheduler exited with {procs[0].returncode}"
+    except BaseException:
+        kill_group(procs[0], signal.SIGKILL)
+        log.close()
+        raise
     for _ in range(workers):
         procs.append(subprocess.Popen([str(dask), "worker", address, "--no-nanny", "--nthreads", "1", "--host",
                                        "127.0.0.1", "--no-dashboard", "--memory-limit", "0"], env=child_env(),

@@ -8,7 +8,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -20,6 +19,7 @@ import numpy as np
 
 from sweep.runner import BLAS_ENV  # noqa: E402  (one definition: the runner's)
 from tests.conftest import reference_atlas  # noqa: F401  (re-exported for the service tests)
+from tests.ports import PortReservation, refused_port, uvicorn_port
 
 TINY = {
     "lattice": {"cells": 10, "c2": 1.0, "boundary": "paper"},
@@ -42,14 +42,6 @@ def child_env(**extra: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWEEP_")}
     env.update(BLAS_ENV, PYTHONWARNINGS="ignore", **extra)
     return env
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def sweep(*args: str, timeout: float = 300, cwd=None, env=None) -> subprocess.CompletedProcess:
@@ -115,11 +107,10 @@ class Service:
             if self.proc.poll() is not None:
                 raise AssertionError(f"sweep serve exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
             if not self.url:  # uvicorn logs the port it bound: "Uvicorn running on http://127.0.0.1:PORT"
-                found = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", self.log()[offset:])
-                if found is None:
+                self.port = uvicorn_port(self.log()[offset:])
+                if self.port is None:
                     time.sleep(0.2)
                     continue
-                self.port = int(found.group(1))
                 self.url = f"http://127.0.0.1:{self.port}"
             try:
                 h = httpx.get(self.url + "/v1/health", timeout=2).json()
@@ -218,11 +209,22 @@ def committed_units(spec: dict, path: str | Path) -> set[str]:
     return {plan.unit(i).name for i in zip(*np.nonzero(states != PENDING))}
 
 
-class DaskProcesses:
-    """A real `dask scheduler` and `dask worker` (2 x 1 thread) on a fixed port; restartable."""
+@contextlib.contextmanager
+def unreachable_scheduler(scheme: str = "tcp"):
+    """A scheduler address where nothing answers while in the context (:func:`tests.ports.refused_port`)."""
+    with refused_port() as port:
+        yield f"{scheme}://127.0.0.1:{port}"
 
-    def __init__(self, workdir: Path, port: int | None = None, nworkers: int = 2):
-        self.port = port or free_port()
+
+class DaskProcesses:
+    """A real `dask scheduler` and `dask worker` (2 x 1 thread) on a port of its own; restartable on it.
+
+    The port is a :class:`tests.ports.PortReservation` held from here to :meth:`stop`: the scheduler listens
+    on it in each of its lives, and in between it is nobody else's (connections are refused)."""
+
+    def __init__(self, workdir: Path, nworkers: int = 2):
+        self.reservation = PortReservation()
+        self.port = self.reservation.port
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.workdir = Path(workdir)
         self.nworkers = nworkers
@@ -256,3 +258,4 @@ class DaskProcesses:
     def stop(self) -> None:
         for proc in self.procs:
             stop_process(proc, timeout=10)
+        self.reservation.close()
