@@ -142,6 +142,7 @@ def test_abort_returns_at_once_and_a_full_run_commits_everything(tmp_path, monke
     assert np.all(st_store.scan(plan, path).states == DONE)
 
 
+@pytest.mark.slow  # a service and its embedded cluster: workers at nice 10 on a loaded machine
 def test_cancel_through_the_api_does_not_wait_for_the_units(tmp_path):
     """A running campaign whose units are held in the embedded cluster's workers: POST .../cancel reaches
     ``cancelled`` (past ``--cancel-timeout``) while they are still held, not when they finish; released, they

@@ -1,7 +1,11 @@
 """`kill -9` of the service mid-campaign, restart on the same state directory: the campaign resumes from its
 atlas, only the missing units are computed, the atlas equals the reference, the events have no gaps; the
 embedded scheduler and workers do not outlive the killed service. Killing the embedded scheduler: the
-service starts a new cluster and the campaign finishes."""
+service starts a new cluster and the campaign finishes.
+
+"Mid-campaign" is made certain, not likely: a :class:`tests.unit_gate.UnitGate` holds every unit in its
+worker; the tests let a few through, one at a time, and kill while the next one is held, so the campaign
+can neither finish nor commit one unit more before the kill, however loaded the machine."""
 
 from __future__ import annotations
 
@@ -18,8 +22,8 @@ from tests.test_service_support import (
     tiny_spec,
     wait_for,
     wait_state,
-    wait_units,
 )
+from tests.unit_gate import UnitGate
 
 
 def cluster_processes(state):
@@ -46,7 +50,10 @@ def alive(procs) -> list:
             pass
     return left
 
-pytestmark = [pytest.mark.slow, pytest.mark.cluster]
+
+# the guards below (and this timeout) are generous: at nice 10 on a loaded machine, a fresh worker took minutes
+# for its first unit; they catch a hang, they are never the gate
+pytestmark = [pytest.mark.slow, pytest.mark.cluster, pytest.mark.timeout(1800)]
 
 
 def slow_spec() -> dict:
@@ -56,31 +63,54 @@ def slow_spec() -> dict:
     return spec
 
 
+def gated_spec() -> dict:
+    """12 units of 10 points, one in flight at a time (in plan order); the gate decides when each may go."""
+    spec = tiny_spec(cells=10, c1={"start": 0.15, "stop": 0.75, "num": 6},
+                     omega={"start": -0.1, "stop": 0.6, "num": 10})
+    spec["run"].update(c1_per_unit=1, window=1)
+    return spec
+
+
+def let_through(gate: UnitGate, n: int) -> list[str]:
+    """Release the units one at a time as they start until ``n`` have committed; return once the next one has
+    started, held (``window`` 1: the only unit in flight). Returns the names of the ``n`` committed units."""
+    done: list[str] = []
+    while len(done) < n:
+        name = gate.wait(lambda: sorted(gate.started() - set(done)), f"unit {len(done) + 1} to start")[0]
+        gate.release(name)
+        outcome = gate.wait_finished({name})[name]
+        assert outcome == "committed", (name, outcome)
+        done.append(name)
+    gate.wait(lambda: gate.started() - set(done), f"unit {n + 1} to start (and be held)")
+    return done
+
+
 def test_kill9_mid_campaign_resumes_only_missing_units(tmp_path):
     state = tmp_path / "state"
     token = add_token(state, "alice")
-    spec = slow_spec()
+    spec = gated_spec()
     store = state / "atlases" / f"{spec_hash(parse_spec(spec))}.zarr"
-    svc = Service(state, "--workers", "2")
+    gate = UnitGate(tmp_path / "gate")
+    svc = Service(state, "--workers", "2", env=gate.env())
     try:
-        svc.start()
+        svc.start(timeout=300)  # workers at nice 10 on a loaded machine
         with svc.client(token) as c:
             r = c.post("/campaigns", json=spec)
             assert r.status_code == 201, r.text
             cid = r.json()["id"]
             total = r.json()["progress"]["units_total"]
-            wait_units(c, cid, 4)
+        released = let_through(gate, 4)
         cluster = cluster_processes(state)
         assert len(cluster) >= 2, "the embedded scheduler and workers run in processes of their own"
-        svc.kill9()
-        wait_for(lambda: alive(cluster), lambda left: not left, 30)  # the cluster does not outlive the service
-        # (a unit in flight may still have committed as its worker stopped: the lock was still its run's)
+        svc.kill9()  # the fifth unit is held in its worker: it cannot commit
+        wait_for(lambda: alive(cluster), lambda left: not left, 90)  # the cluster does not outlive the service
         done_at_kill = committed_units(spec, store)
-        assert 4 <= len(done_at_kill) < total, "kill the service mid-campaign"
+        assert done_at_kill == set(released) and len(released) == 4 < total
 
-        svc.start()
+        gate.release()  # every unit from now on: the restarted service computes the rest
+        svc.start(timeout=300)
         with svc.client(token) as c:
-            camp = wait_state(c, cid, "succeeded", timeout=180)
+            camp = wait_state(c, cid, "succeeded", timeout=900)
             evs = events(c, cid)
         assert [e["seq"] for e in evs] == list(range(1, camp["seq"] + 1)), "the event sequence has a gap"
         requeued = [e for e in evs if e["type"] == "state" and e["data"]["state"] == "queued"]
@@ -103,18 +133,20 @@ def test_a_dead_embedded_scheduler_is_started_again(tmp_path):
 
     state = tmp_path / "state"
     token = add_token(state, "alice")
-    spec = slow_spec()
+    spec = gated_spec()
     store = state / "atlases" / f"{spec_hash(parse_spec(spec))}.zarr"
-    svc = Service(state, "--workers", "2")
+    gate = UnitGate(tmp_path / "gate")
+    svc = Service(state, "--workers", "2", env=gate.env())
     try:
-        svc.start()
+        svc.start(timeout=300)
         with svc.client(token) as c:
             cid = c.post("/campaigns", json=spec).json()["id"]
-            wait_units(c, cid, 3)
+            let_through(gate, 3)  # and the fourth is held: the campaign is running when its scheduler dies
             scheduler = [p for p in cluster_processes(state) if "dask_scheduler" in " ".join(p.cmdline())]
             assert len(scheduler) == 1
             os.kill(scheduler[0].pid, signal.SIGKILL)
-            camp = wait_state(c, cid, "succeeded", timeout=240)
+            gate.release()
+            camp = wait_state(c, cid, "succeeded", timeout=900)
             evs = events(c, cid)
             health = c.get("/health").json()
         states = [e["data"]["state"] for e in evs if e["type"] == "state"]
