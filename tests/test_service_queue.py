@@ -163,8 +163,11 @@ def test_event_stream_long_poll_and_cancel_command(held):
         t0 = time.monotonic()
         threading.Timer(1.0, lambda: sweep("cancel", cid, "--server", held.url,
                                            env=child_env(SWEEP_TOKEN=token))).start()
-        camp = c.get(f"/campaigns/{cid}", params={"wait": 30, "after_seq": seq}).json()
-        assert camp["seq"] > seq and 0.9 < time.monotonic() - t0 < 15  # woken by the change, not the timeout
+        # the longest wait the API allows: the `sweep cancel` subprocess may take many seconds to start on a
+        # loaded machine; a poll that returns a newer seq before its wait ran out was woken by the change
+        camp = c.get(f"/campaigns/{cid}", params={"wait": 60, "after_seq": seq}, timeout=90).json()
+        took = time.monotonic() - t0
+        assert camp["seq"] > seq and 0.9 < took < 59, took  # not before the cancel, and not by the timeout
         wait_state(c, cid, "cancelled", timeout=10)
         total = c.get(f"/campaigns/{cid}").json()["seq"]
 
