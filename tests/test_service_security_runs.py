@@ -1,6 +1,6 @@
 """The service's defences that need campaigns to run (issue 13, items 4, 8 and 12), against a real `sweep serve`.
 
-- ``/summary`` is computed once per atlas version however many ask at once, in a thread of its own, and
+- ``/summary`` is computed once per atlas version however many ask at once, in a process of its own, and
   gives the numbers of ``sweep show --json`` (an independent path: the CLI's row-by-row read-out);
 - ``DELETE ?purge_atlas=true`` cannot delete the atlas of a submission of the same spec that comes while
   the deletion runs;
