@@ -118,3 +118,27 @@ def test_campaign_with_the_structured_spectrum_and_an_audit(tmp_path):
     n_audited = np.isfinite(audit[ok]).sum()
     assert 0.2 * ok.sum() < n_audited < 0.8 * ok.sum()
     assert np.nanmax(audit) <= 1e-9
+
+
+def test_sweep_kernels_load_from_numba_disk_cache_in_a_fresh_process():
+    """The Weierstrass sweeps are module-level numba functions with ``cache=True``: a second process loads them
+    from the disk cache instead of compiling them again (a closure is compiled in every dask worker process)."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from workers import spectrum_structured as ss\n"
+            "rng = np.random.default_rng(0)\n"
+            "bands = ss.ba_bands(rng.normal(size=9), rng.normal(size=9), np.ones(8))\n"
+            "re, cx = np.linspace(-1, 1, 7), np.array([0.1 + 0.5j])\n"
+            "ss.sweep(bands, re, cx, np.empty(7), np.empty(1), 9)\n"
+            "z = np.linspace(-1, 1, 9) + 0.1j\n"
+            "ss.sweep_free(bands, z, np.empty(9), 9)\n"
+            "print(sum(ss.sweep.stats.cache_hits.values()),"
+            " sum(ss.sweep_free.stats.cache_hits.values()), sum(ss.sweep.stats.cache_misses.values()),"
+            " sum(ss.sweep_free.stats.cache_misses.values()))\n")
+    for _ in range(2):  # the first run may have to write the cache
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    hits_sweep, hits_free, misses_sweep, misses_free = (int(x) for x in out)
+    assert hits_sweep >= 1 and hits_free >= 1
+    assert misses_sweep == 0 and misses_free == 0

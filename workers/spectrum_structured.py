@@ -32,6 +32,9 @@ any floating-point eigenvalue solver makes about its backward error.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+from workers.spectrum_tridiagonal import _renorm, det_band
 
 __all__ = ["ba_bands", "bands_to_dense", "Tracker", "structured_sigma", "STATS", "RTOL", "MAX_SWEEPS"]
 
@@ -70,101 +73,93 @@ def bands_to_dense(bands: np.ndarray) -> np.ndarray:
     return out
 
 
-_KERNELS = None
+# the Weierstrass sweeps at module level, so that numba's disk cache holds them (closures were compiled again
+# in every dask worker process); the determinant det(BA - z I) by a banded LU is the tridiagonal path's kernel
+@njit(cache=True, error_model="numpy")
+def sweep(bands, re, cx, rw, cw, m_total):
+    """One Gauss-Seidel Weierstrass sweep over the real roots ``re`` and the upper-half roots ``cx``.
 
-
-def _kernels():
-    """Compile (once, cached on disk) the numba kernels."""
-    global _KERNELS
-    if _KERNELS is not None:
-        return _KERNELS
-    from numba import njit
-
-    # the determinant det(BA - z I) by a banded LU: the module-level kernel of the tridiagonal path (one
-    # copy, cached on disk by numba; closures are not)
-    from workers.spectrum_tridiagonal import _renorm, det_band
-
-    @njit(cache=True, error_model="numpy")
-    def sweep(bands, re, cx, rw, cw, m_total):
-        """One Gauss-Seidel Weierstrass sweep over the real roots ``re`` and the upper-half roots ``cx``.
-
-        Writes |W_i| into ``rw`` / ``cw`` and updates the roots in place. ``m_total`` = M.
-        The sign: q(z) = det(zI - BA) = (-1)^M det(BA - zI).
-        """
-        sgn = -1.0 if m_total % 2 == 1 else 1.0
-        wr = np.zeros((3, 6))
-        wc = np.zeros((3, 6), dtype=np.complex128)
-        nr = re.size
-        nc = cx.size
-        for i in range(nr):
-            x = re[i]
-            m, e = det_band(bands, x, wr)
-            m = m * sgn
-            # divide by prod_{j != i} (x - re_j) * prod_k |x - cx_k|^2
-            for j in range(nr):
-                if j != i:
-                    m = m / (x - re[j])
-                    if abs(m) > 1e150 or abs(m) < 1e-150:
-                        if m == 0:
-                            break
-                        m, e = _renorm(m, e)
-            for j in range(nc):
-                d = x - cx[j]
-                m = m / (d.real * d.real + d.imag * d.imag)
+    Writes |W_i| into ``rw`` / ``cw`` and updates the roots in place. ``m_total`` = M.
+    The sign: q(z) = det(zI - BA) = (-1)^M det(BA - zI).
+    """
+    sgn = -1.0 if m_total % 2 == 1 else 1.0
+    wr = np.zeros((3, 6))
+    wc = np.zeros((3, 6), dtype=np.complex128)
+    nr = re.size
+    nc = cx.size
+    for i in range(nr):
+        x = re[i]
+        m, e = det_band(bands, x, wr)
+        m = m * sgn
+        # divide by prod_{j != i} (x - re_j) * prod_k |x - cx_k|^2
+        for j in range(nr):
+            if j != i:
+                m = m / (x - re[j])
                 if abs(m) > 1e150 or abs(m) < 1e-150:
                     if m == 0:
                         break
                     m, e = _renorm(m, e)
-            wv = m * 10.0 ** e if e > -300 else 0.0
-            if not np.isfinite(wv):
-                wv = 1e300
-            re[i] = x - wv
-            rw[i] = abs(wv)
-        for i in range(nc):
-            z = cx[i]
-            m, e = det_band(bands, z, wc)
-            m = m * sgn
-            for j in range(nr):
-                m = m / (z - re[j])
+        for j in range(nc):
+            d = x - cx[j]
+            m = m / (d.real * d.real + d.imag * d.imag)
+            if abs(m) > 1e150 or abs(m) < 1e-150:
+                if m == 0:
+                    break
                 m, e = _renorm(m, e)
-            for j in range(nc):
-                if j != i:
-                    m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
-                    m, e = _renorm(m, e)
-            m = m / (z - np.conj(z))
+        wv = m * 10.0 ** e if e > -300 else 0.0
+        if not np.isfinite(wv):
+            wv = 1e300
+        re[i] = x - wv
+        rw[i] = abs(wv)
+    for i in range(nc):
+        z = cx[i]
+        m, e = det_band(bands, z, wc)
+        m = m * sgn
+        for j in range(nr):
+            m = m / (z - re[j])
             m, e = _renorm(m, e)
-            wv = m * 10.0 ** e if e > -300 else 0.0j
-            if not np.isfinite(wv.real) or not np.isfinite(wv.imag):
-                wv = 1e300 + 0j
-            cx[i] = z - wv
-            cw[i] = abs(wv)
+        for j in range(nc):
+            if j != i:
+                m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
+                m, e = _renorm(m, e)
+        m = m / (z - np.conj(z))
+        m, e = _renorm(m, e)
+        wv = m * 10.0 ** e if e > -300 else 0.0j
+        if not np.isfinite(wv.real) or not np.isfinite(wv.imag):
+            wv = 1e300 + 0j
+        cx[i] = z - wv
+        cw[i] = abs(wv)
 
-    @njit(cache=True, error_model="numpy")
-    def sweep_free(bands, z, zw, m_total):
-        """One Gauss-Seidel Weierstrass sweep over M free complex approximations ``z`` (no symmetry imposed)."""
-        sgn = -1.0 if m_total % 2 == 1 else 1.0
-        wc = np.zeros((3, 6), dtype=np.complex128)
-        n = z.size
-        for i in range(n):
-            zi = z[i]
-            m, e = det_band(bands, zi, wc)
-            m = m * sgn
-            for j in range(n):
-                if j != i:
-                    m = m / (zi - z[j])
-                    a = abs(m.real) + abs(m.imag)
-                    if a > 1e150 or a < 1e-150:
-                        if a == 0:
-                            break
-                        m, e = _renorm(m, e)
-            wv = m * 10.0 ** e if e > -300 else 0.0j
-            if not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
-                wv = 1e300 + 0j
-            z[i] = zi - wv
-            zw[i] = abs(wv)
 
-    _KERNELS = (det_band, sweep, sweep_free)
-    return _KERNELS
+@njit(cache=True, error_model="numpy")
+def sweep_free(bands, z, zw, m_total):
+    """One Gauss-Seidel Weierstrass sweep over M free complex approximations ``z`` (no symmetry imposed)."""
+    sgn = -1.0 if m_total % 2 == 1 else 1.0
+    wc = np.zeros((3, 6), dtype=np.complex128)
+    n = z.size
+    for i in range(n):
+        zi = z[i]
+        m, e = det_band(bands, zi, wc)
+        m = m * sgn
+        for j in range(n):
+            if j != i:
+                m = m / (zi - z[j])
+                a = abs(m.real) + abs(m.imag)
+                if a > 1e150 or a < 1e-150:
+                    if a == 0:
+                        break
+                    m, e = _renorm(m, e)
+        wv = m * 10.0 ** e if e > -300 else 0.0j
+        if not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
+            wv = 1e300 + 0j
+        z[i] = zi - wv
+        zw[i] = abs(wv)
+
+
+def _kernels():
+    """The compiled kernels (det_band, sweep, sweep_free); numba's disk cache makes this cheap after the first
+    process."""
+    return det_band, sweep, sweep_free
 
 
 class Tracker:
