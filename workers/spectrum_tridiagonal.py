@@ -59,13 +59,15 @@ LAMBDA_TOL = 1e-10  # max Re lambda is certified to this (absolute)
 PAIR_TOL = 1e-8  # |Im z| below this (relative) makes a QL eigenvalue a real root
 MAX_POLISH = 10  # rounds of Weierstrass steps on the roots that matter
 MAX_POLISHED = 64  # more roots to polish than this in one round: one full Jacobi step instead
+MAX_CANDIDATES = 4  # factorizations tried (A or B, from either end, by increasing growth) before the dense fallback
+HOPELESS = 0.25  # more than this fraction of the roots open after the first disks: try the next candidate at once
 
 # return codes of the kernel
 OK, FAIL_GROWTH, FAIL_HYPERBOLIC, FAIL_QL, FAIL_PAIRING, FAIL_TRACE = 0, 1, 2, 3, 4, 5
 FAIL_REASONS = {FAIL_GROWTH: "growth", FAIL_HYPERBOLIC: "hyperbolic", FAIL_QL: "ql", FAIL_PAIRING: "pairing",
                 FAIL_TRACE: "trace"}
 STATS = {"points": 0, "fallback": 0, "growth": 0, "hyperbolic": 0, "ql": 0, "pairing": 0, "trace": 0,
-         "radius": 0}
+         "radius": 0, "hopeless": 0}
 
 # the O(M) determinant of workers.spectrum_structured, at module level here so that numba's disk cache
 # holds it (closures are compiled again in every process)
@@ -458,34 +460,34 @@ def candidate(f, g, kap):
     return s, sig, grow
 
 @njit(cache=True)
-def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
-    """Steps 1-3: (code, eigenvalues (complex, M), growth, worst hyperbolic condition, dg, e2)."""
+def candidate_growths(a, b, kap):
+    """Element growth of the LDL^T of the four candidates: A, A reversed, B, B reversed (step 1)."""
+    out = np.empty(4)
+    _, _, out[0] = ldl(a, kap)
+    _, _, out[1] = ldl(a[::-1].copy(), kap[::-1].copy())
+    _, _, out[2] = ldl(b, kap)
+    _, _, out[3] = ldl(b[::-1].copy(), kap[::-1].copy())
+    return out
+
+
+@njit(cache=True)
+def sigma_candidate(a, b, kap, pick, max_cond, max_iter):
+    """Steps 1-3 with candidate ``pick`` (0: A, 1: A reversed, 2: B, 3: B reversed):
+    (code, eigenvalues (complex, M), growth, worst hyperbolic condition, dg, e2)."""
     m = a.size
-    ar = a[::-1].copy()
-    br = b[::-1].copy()
-    kr = kap[::-1].copy()
-    best = np.inf
-    pick = 0
-    for c in range(4):
-        f = a if c == 0 else (ar if c == 1 else (b if c == 2 else br))
-        kk = kap if c % 2 == 0 else kr
-        _, _, grow = ldl(f, kk)
-        if grow < best:
-            best = grow
-            pick = c
     z = np.zeros(m, dtype=np.complex128)
     dg = np.zeros(m)
     e2 = np.zeros(max(m - 1, 0))
-    if not best <= max_growth:
-        return 1, z, best, 0.0, dg, e2
     if pick == 0:
         s, sig, grow = candidate(a, b, kap)
     elif pick == 1:
-        s, sig, grow = candidate(ar, br, kr)
+        s, sig, grow = candidate(a[::-1].copy(), b[::-1].copy(), kap[::-1].copy())
     elif pick == 2:
         s, sig, grow = candidate(b, a, kap)
     else:
-        s, sig, grow = candidate(br, ar, kr)
+        s, sig, grow = candidate(b[::-1].copy(), a[::-1].copy(), kap[::-1].copy())
+    if not np.isfinite(grow):
+        return 1, z, grow, 0.0, dg, e2
     worst = reduce_pencil(s, sig, max_cond)
     if not worst <= max_cond:
         return 2, z, grow, worst, dg, e2
@@ -498,6 +500,18 @@ def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
     if not tqlrat(z, e2, max_iter):
         return 3, z, grow, worst, dg, e2
     return 0, z, grow, worst, dg, e2
+
+
+@njit(cache=True)
+def sigma_kernel(a, b, kap, max_growth, max_cond, max_iter):
+    """Steps 1-3 with the candidate of least growth: (code, eigenvalues (complex, M), growth, worst hyperbolic
+    condition, dg, e2)."""
+    grows = candidate_growths(a, b, kap)
+    pick = int(np.argmin(grows))
+    if not grows[pick] <= max_growth:
+        m = a.size
+        return 1, np.zeros(m, dtype=np.complex128), grows[pick], 0.0, np.zeros(m), np.zeros(max(m - 1, 0))
+    return sigma_candidate(a, b, kap, pick, max_cond, max_iter)
 
 @njit(cache=True, error_model="numpy")
 def _norm(v, e):
@@ -643,16 +657,35 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
     Re lambda = sqrt(|sigma|) ~ 1e-7 uncertain in the conservative case).
     """
     STATS["points"] += 1
-    sigma_kernel, _, weierstrass_ba = _kernel()
-    m = a_diag.size
-    code, z, grow, worst, _, _ = sigma_kernel(np.ascontiguousarray(a_diag, dtype=float),
-                                              np.ascontiguousarray(b_diag, dtype=float),
-                                              np.ascontiguousarray(kappa, dtype=float),
-                                              MAX_GROWTH, MAX_HYPERBOLIC_COND, MAX_QL_ITER)
-    info = {"growth": float(grow), "hyperbolic_cond": float(worst), "polished": 0, "rounds": 0}
-    if code != OK:
-        info["reason"] = FAIL_REASONS[code]
-        return None, info
+    a_diag = np.ascontiguousarray(a_diag, dtype=float)
+    b_diag = np.ascontiguousarray(b_diag, dtype=float)
+    kappa = np.ascontiguousarray(kappa, dtype=float)
+    grows = candidate_growths(a_diag, b_diag, kappa)
+    order = [int(c) for c in np.argsort(grows, kind="stable") if grows[c] <= MAX_GROWTH][:MAX_CANDIDATES]
+    info = {"growth": float(grows.min()), "hyperbolic_cond": np.nan, "polished": 0, "rounds": 0, "candidates": 0,
+            "reason": "growth"}
+    for pick in order:
+        code, z, grow, worst, _, _ = sigma_candidate(a_diag, b_diag, kappa, pick, MAX_HYPERBOLIC_COND, MAX_QL_ITER)
+        info.update(growth=float(grow), hyperbolic_cond=float(worst), candidate=pick)
+        info["candidates"] += 1
+        if code != OK:
+            info["reason"] = FAIL_REASONS[code]
+            continue
+        sigma = _certify(z, bands, gamma, tol, exact_zero, info)
+        if sigma is not None:
+            info.pop("reason", None)
+            return sigma, info
+    return None, info
+
+
+def _certify(z, bands, gamma, tol, exact_zero, info):
+    """Step 4 on the approximations ``z`` of one candidate: the certified eigenvalues, or None (``info["reason"]``).
+
+    A candidate whose first inclusion disks leave more than ``HOPELESS`` of the roots open (its reduction lost
+    the spectrum, as on the narrow-gap lines c1 = 0.95, where every candidate's eigenvalues are off by about
+    0.05) is given up at once: polishing from there (Durand-Kerner steps) did not converge on any such point.
+    """
+    m = bands.shape[0]
     re, cx = _pair(z)
     wr = np.zeros(re.size)
     wc = np.zeros(cx.size, dtype=complex)
@@ -665,7 +698,7 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
             rc = m * np.abs(wc)
             if not (np.all(np.isfinite(rr)) and np.all(np.isfinite(rc))):
                 info["reason"] = "radius"
-                return None, info
+                return None
             ub_r, ub_c, iso = _bounds(re, cx, rr, rc, gamma)
             if exact_zero and re.size:
                 k0 = int(np.argmin(np.abs(re)))
@@ -694,7 +727,10 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
                     bad_r[k] = True
             if not bad_r.any() and not bad_c.any():
                 info["rounds"] = rnd
-                return np.concatenate([re, cx, np.conj(cx)]), info
+                return np.concatenate([re, cx, np.conj(cx)])
+            if rnd == 0 and bad_r.sum() + bad_c.sum() > HOPELESS * m:
+                info["reason"] = "hopeless"
+                return None
             if rnd == MAX_POLISH:
                 break
             ir = np.flatnonzero(bad_r)
@@ -733,7 +769,7 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
                 new = old - wc[i]
                 if new.imag <= 0:
                     info["reason"] = "pairing"
-                    return None, info
+                    return None
                 wr *= np.abs(re - old) ** 2 / np.abs(re - new) ** 2
                 f = (cx - old) * (cx - np.conj(old)) / ((cx - new) * (cx - np.conj(new)))
                 f[i] = 1.0
@@ -741,7 +777,7 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
                 cx[i] = new
             weierstrass_ba(bands, re, cx, ir, ic, wr, wc)
     info["reason"] = "radius"
-    return None, info
+    return None
 
 
 def _retype(re: np.ndarray, cx: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,112 @@
+"""End-to-end rate of ``sweep run`` (embedded LocalCluster, 2 workers, start-up included) against the paper's method.
+
+    python tests/benchmarks/bench_end_to_end.py [--cells 50 200] [--omega-num 41 11] [--c1-num 8 4]
+                                                [--baseline-points 12 3] [--spectra tridiagonal dense]
+
+For each lattice size: one ``sweep run SPEC --workers 2 --no-progress`` subprocess per ``[solver] spectrum``
+(a fresh store; the wall time from the launch of the CLI to its exit, so interpreter start-up, the cluster's
+start-up, the scheduling and the zarr writes all count), on the Fig. 5 driven grid thinned to
+``--omega-num`` omega x ``--c1-num`` c1 (c1 from 0.05 to 0.95, so the narrow-gap lines are in), Gamma = 0.04,
+h = 0.05, both branches. The baseline is the paper-style method (``tests/benchmarks/bench_point.py``:
+``scipy.optimize.fsolve`` on the 2M real unknowns with its finite-difference Jacobian, warm-started along
+omega, then a dense ``eig`` of the 2M x 2M linearization), timed in this process on ``--baseline-points``
+omega points of one line (c1 = 0.6, branch -1) and scaled to the grid's points with ideal 2-core parallelism
+(points x time per point / 2): a lower bound on its cost. Prints points/s and the ratios, measured in one
+run; the load average comes with them (the machine may be shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+GAMMA, H = 0.04, 0.05
+
+
+def spec(store: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> dict:
+    return {
+        "lattice": {"cells": cells},
+        "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": omega_num},
+                 "c1": {"start": 0.05, "stop": 0.95, "num": c1_num},
+                 "h": [H], "gamma": [GAMMA], "branch": "both"},
+        "solver": {"spectrum": spectrum},
+        "run": {"store": str(store), "c1_per_unit": 1},
+    }
+
+
+def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> tuple[float, int]:
+    path = work / f"e2e-{cells}-{spectrum}.json"
+    path.write_text(json.dumps(spec(work / f"e2e-{cells}-{spectrum}.zarr", cells, omega_num, c1_num, spectrum)))
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               PYTHONWARNINGS="ignore")
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "sweep.cli", "run", str(path), "--workers", "2", "--no-progress",
+                    "--dashboard", "none"], check=True, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    return wall, 2 * omega_num * c1_num
+
+
+def baseline_per_point(cells: int, points: int) -> float:
+    """Seconds per point of the paper-style method (fsolve + dense 2M x 2M eig), one line, warm-started."""
+    from scipy.optimize import fsolve
+
+    from workers import closed_forms as cf
+    from workers.lattice import general_residual, linearization_dense, make_lattice
+    from workers.states import solve_point
+
+    c1, branch = 0.6, -1
+    omega = np.linspace(branch * cf.chi(H, GAMMA) + 0.01, 0.37, points)
+    lat = make_lattice(cells, c1)
+    start = solve_point(float(omega[0]), c1, H, GAMMA, branch, cells=cells).psi
+    x = np.ravel(np.column_stack([start.real, start.imag]))
+    warnings.simplefilter("ignore", RuntimeWarning)  # fsolve's "not making good progress" near the band edge
+    t0 = time.perf_counter()
+    for w in omega:
+        x = fsolve(general_residual, x, args=(lat, float(w), GAMMA, H), xtol=1e-12)
+        np.linalg.eigvals(linearization_dense(x, lat, float(w), GAMMA, H))
+    return (time.perf_counter() - t0) / points
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", type=int, nargs="+", default=[50, 200])
+    ap.add_argument("--omega-num", type=int, nargs="+", default=[41, 11], help="per lattice size")
+    ap.add_argument("--c1-num", type=int, nargs="+", default=[8, 4], help="per lattice size")
+    ap.add_argument("--baseline-points", type=int, nargs="+", default=[12, 3], help="per lattice size")
+    ap.add_argument("--spectra", nargs="+", default=["tridiagonal", "dense"])
+    ap.add_argument("--workdir", default=None)
+    args = ap.parse_args()
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-e2e-"))
+    for k, cells in enumerate(args.cells):
+        omega_num, c1_num, bpoints = args.omega_num[k], args.c1_num[k], args.baseline_points[k]
+        base = baseline_per_point(cells, bpoints)
+        rates = {}
+        for spectrum in args.spectra:
+            wall, points = sweep_run(work, cells, omega_num, c1_num, spectrum)
+            rates[spectrum] = points / wall
+            print(f"cells={cells:4d}: sweep run, spectrum = {spectrum!r}: {points} points in {wall:.1f} s "
+                  f"(start-up included) = {points / wall:.1f} points/s; load {os.getloadavg()[0]:.1f}", flush=True)
+        base_rate = 2.0 / base  # ideal 2-core parallelism
+        print(f"cells={cells:4d}: paper-style baseline {1e3 * base:.0f} ms/point ({bpoints} points), "
+              f"{base_rate:.2f} points/s on 2 cores (ideal); " +
+              ", ".join(f"{s} {r / base_rate:.1f}x the baseline" for s, r in rates.items()) +
+              (f"; tridiagonal / dense {rates['tridiagonal'] / rates['dense']:.2f}x"
+               if {"tridiagonal", "dense"} <= rates.keys() else ""), flush=True)
+    print(f"load average at the end: {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
