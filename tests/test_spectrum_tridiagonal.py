@@ -104,3 +104,69 @@ def test_tridiagonal_equals_dense_at_400_cells():
         assert ok.sum() >= 2
         np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
         assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
+
+
+def _point(c1, h, gamma, branch, cells, omega):
+    """(a_diag, b_diag, kappa, bands) of the phase-locked state at one omega (workers.stability's matrices)."""
+    from workers import closed_forms as cf
+
+    line = solve_line([omega], c1, h, gamma, branch, cells=cells, keep_states=True, with_mode=False)
+    s = line.states[0]
+    assert s.psi is not None
+    chi = cf.chi(h, gamma)
+    phi = (np.conj(cf.zeta(h, gamma, branch)) * s.psi).real
+    a = phi**2 - (s.nu + 2 * branch * chi)
+    b = 3 * phi**2 - s.nu
+    return a, b, s.lattice.kappa, ss.ba_bands(a, b, s.lattice.kappa)
+
+
+NEAR_ONSET = [(0.6, -0.05, 0.04, -1, 200, -0.025), (0.6, -0.05, 0.04, -1, 200, 0.018),
+              (0.6, 0.05, 0.04, 1, 200, 0.04), (0.6, 0.05, 0.04, 1, 200, 0.08)]
+
+
+def test_another_factorization_is_tried_before_the_dense_fallback(monkeypatch):
+    """Near the onset at 200 cells the least-growth factorization's reduction is sometimes not certified; the
+    next of the four candidates (A or B, either end) then is, and agrees with LAPACK. With one candidate only,
+    fewer points are certified."""
+    certified = {1: 0, tri.MAX_CANDIDATES: 0}
+    retried = 0
+    for point in NEAR_ONSET:
+        a, b, kap, bands = _point(*point)
+        gamma = point[2]
+        ref = np.linalg.eigvals(ss.bands_to_dense(bands))
+        mr_ref, cplx_ref = _max_re(ref, gamma)
+        for n in certified:
+            monkeypatch.setattr(tri, "MAX_CANDIDATES", n)
+            sigma, info = tri.certified_sigma(a, b, kap, bands, gamma)
+            if sigma is not None:
+                certified[n] += 1
+                retried += n > 1 and info["candidates"] > 1
+                mr, cplx = _max_re(sigma, gamma)
+                assert abs(mr - mr_ref) <= 1e-9 and cplx == cplx_ref
+    assert retried >= 1
+    assert certified[tri.MAX_CANDIDATES] > certified[1]
+
+
+def test_narrow_gap_line_at_200_cells_equals_dense():
+    """c1 = 0.95 (gap 0.05), 200 cells, both branches, strongly unstable: every reduction loses the spectrum here
+    (eigenvalues off by about 0.05), so those points must be given up at once ("hopeless", no polishing) and
+    computed densely; max Re lambda equals LAPACK's to 1e-9 with the same leading type either way."""
+    omega = np.array([-0.05, 0.2, 0.45])
+    for branch in (1, -1):
+        dense = solve_line(omega, 0.95, 0.05, 0.04, branch, cells=200, with_mode=False).arrays
+        before = dict(tri.STATS)
+        fast = solve_line(omega, 0.95, 0.05, 0.04, branch, cells=200, with_mode=False, spectrum="tridiagonal").arrays
+        ok = dense["status"] == st.OK
+        assert ok.sum() >= 2
+        np.testing.assert_array_equal(fast["status"], dense["status"])
+        np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
+        assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
+        assert tri.STATS["points"] - before["points"] >= ok.sum()
+    # the given-up points cost no polishing
+    a, b, kap, bands = _point(0.95, 0.05, 0.04, 1, 200, 0.45)
+    sigma, info = tri.certified_sigma(a, b, kap, bands, 0.04)
+    if sigma is None:
+        assert info["reason"] == "hopeless" and info["polished"] == 0 and info["candidates"] == tri.MAX_CANDIDATES
+    else:
+        ref = np.linalg.eigvals(ss.bands_to_dense(bands))
+        assert abs(_max_re(sigma, 0.04)[0] - _max_re(ref, 0.04)[0]) <= 1e-9

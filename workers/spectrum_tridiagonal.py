@@ -523,10 +523,22 @@ def _norm(v, e):
     return v, e
 
 @njit(cache=True, error_model="numpy")
+def _scale_den(den, ed):
+    """Keep a running product within 1e+-100 (a power-of-ten exponent ``ed`` aside): comparisons, no division."""
+    a = abs(den.real) + abs(den.imag)
+    if a > 1e100:
+        return den * 1e-100, ed + 100
+    if a < 1e-100:
+        return den * 1e100, ed - 100
+    return den, ed
+
+
+@njit(cache=True, error_model="numpy")
 def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
     """Signed Weierstrass corrections of det(z - B A) (B A from its five diagonals ``bands``) at the real
     roots ``re[ir]`` and the upper-half roots ``cx[ic]`` (their mirrors are roots too), written to ``wr[ir]``,
-    ``wc[ic]``. O(M) per root."""
+    ``wc[ic]``. O(M) per root: one banded determinant, then the product of the differences to the other roots
+    (multiplied up and divided once; coinciding roots give an infinite correction, reported as 1e300)."""
     m_total = bands.shape[0]
     sgn = -1.0 if m_total % 2 == 1 else 1.0
     w_r = np.zeros((3, 6))
@@ -538,14 +550,17 @@ def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
         x = re[i]
         m, e = det_band(bands, x, w_r)
         m = m * sgn
+        den = 1.0
+        ed = 0
         for j in range(nr):
             if j != i:
-                m = m / (x - re[j])
-                m, e = _norm(m, e)
+                den *= x - re[j]
+                den, ed = _scale_den(den, ed)
         for j in range(nc):
             d = x - cx[j]
-            m = m / (d.real * d.real + d.imag * d.imag)
-            m, e = _norm(m, e)
+            den *= d.real * d.real + d.imag * d.imag
+            den, ed = _scale_den(den, ed)
+        m, e = _norm(m / den, e - ed)
         wv = m * 10.0 ** e if e > -300 else 0.0
         if e > 300 or not np.isfinite(wv):
             wv = 1e300
@@ -555,20 +570,20 @@ def weierstrass_ba(bands, re, cx, ir, ic, wr, wc):
         z = cx[i]
         m, e = det_band(bands, z, w_c)
         m = m * sgn
+        den = z - np.conj(z)
+        ed = 0
         for j in range(nr):
-            m = m / (z - re[j])
-            m, e = _norm(m, e)
+            den *= z - re[j]
+            den, ed = _scale_den(den, ed)
         for j in range(nc):
             if j != i:
-                m = m / ((z - cx[j]) * (z - np.conj(cx[j])))
-                m, e = _norm(m, e)
-        m = m / (z - np.conj(z))
-        m, e = _norm(m, e)
+                den *= (z - cx[j]) * (z - np.conj(cx[j]))
+                den, ed = _scale_den(den, ed)
+        m, e = _norm(m / den, e - ed)
         wv = m * 10.0 ** e if e > -300 else 0.0j
         if e > 300 or not (np.isfinite(wv.real) and np.isfinite(wv.imag)):
             wv = 1e300 + 0j
         wc[i] = wv
-
 
 
 def _kernel():
@@ -622,6 +637,14 @@ def _pair(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     down = np.conj(z[~real & (z.imag < 0)])
     reals = [z.real[real]]
     pairs = []
+    if up.size and up.size == down.size:  # the usual case: each upper value's partner is its mirror in order
+        up_s = up[np.argsort(up.real, kind="stable")]
+        down_s = down[np.argsort(down.real, kind="stable")]
+        dist = np.abs(up_s - down_s)
+        if dist.max() <= 1e-4 * scale:
+            re = np.sort(z.real[real])
+            cx = 0.5 * (up_s + down_s)
+            return re, cx[np.argsort(cx.real)]
     if up.size and down.size:
         dist = np.abs(up[:, None] - down[None, :])
         used_u = np.zeros(up.size, dtype=bool)

@@ -109,6 +109,10 @@ def main():
               f"max |d max Re lambda| {dr:.1e}, complex pairs per point {ncomplex:.1f}, their number changes "
               f"between {100 * changed:.0f}% of consecutive points; "
               f"eigenmode {1e3 * tm_new:.3f} ms (was {1e3 * tm_old:.3f} ms, {tm_old / max(tm_new, 1e-9):.1f}x)")
+        if args.method == "tridiagonal":
+            print("           fallbacks by reason: " + ", ".join(f"{k} {v}" for k, v in tri.STATS.items()
+                                                             if k not in ("points", "fallback") and v)
+                  + f"; load {os.getloadavg()[0]:.1f}", flush=True)
     lo, hi = min(per), max(per)
     if lo != hi:
         print(f"growth {lo} -> {hi} cells: dense {per[hi][0] / per[lo][0]:.1f}x, {args.method} "
