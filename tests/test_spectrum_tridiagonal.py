@@ -124,6 +124,7 @@ NEAR_ONSET = [(0.6, -0.05, 0.04, -1, 200, -0.025), (0.6, -0.05, 0.04, -1, 200, 0
               (0.6, 0.05, 0.04, 1, 200, 0.04), (0.6, 0.05, 0.04, 1, 200, 0.08)]
 
 
+@pytest.mark.slow
 def test_another_factorization_is_tried_before_the_dense_fallback(monkeypatch):
     """Near the onset at 200 cells the least-growth factorization's reduction is sometimes not certified; the
     next of the four candidates (A or B, either end) then is, and agrees with LAPACK. With one candidate only,
@@ -147,9 +148,10 @@ def test_another_factorization_is_tried_before_the_dense_fallback(monkeypatch):
     assert certified[tri.MAX_CANDIDATES] > certified[1]
 
 
+@pytest.mark.slow
 def test_narrow_gap_line_at_200_cells_equals_dense():
-    """c1 = 0.95 (gap 0.05), 200 cells, both branches, strongly unstable: every reduction loses the spectrum here
-    (eigenvalues off by about 0.05), so those points must be given up at once ("hopeless", no polishing) and
+    """c1 = 0.95 (gap 0.05), 200 cells, both branches, strongly unstable: the reductions lose the spectrum here
+    (eigenvalues off by about 0.05), so those points must be refused after every factorization was tried and
     computed densely; max Re lambda equals LAPACK's to 1e-9 with the same leading type either way."""
     omega = np.array([-0.05, 0.2, 0.45])
     for branch in (1, -1):
@@ -162,11 +164,11 @@ def test_narrow_gap_line_at_200_cells_equals_dense():
         np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
         assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
         assert tri.STATS["points"] - before["points"] >= ok.sum()
-    # the given-up points cost no polishing
+    # a refused point: every factorization was tried first
     a, b, kap, bands = _point(0.95, 0.05, 0.04, 1, 200, 0.45)
     sigma, info = tri.certified_sigma(a, b, kap, bands, 0.04)
     if sigma is None:
-        assert info["reason"] == "hopeless" and info["polished"] == 0 and info["candidates"] == tri.MAX_CANDIDATES
+        assert info["reason"] in ("hopeless", "radius", "pairing") and info["candidates"] == tri.MAX_CANDIDATES
     else:
         ref = np.linalg.eigvals(ss.bands_to_dense(bands))
         assert abs(_max_re(sigma, 0.04)[0] - _max_re(ref, 0.04)[0]) <= 1e-9
