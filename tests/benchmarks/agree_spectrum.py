@@ -46,7 +46,9 @@ def main():
              for cells in args.cells for h, gamma, branch in CASES for c1 in C1]
     if args.near:
         lines += [(cells, 0.05, 0.04, -1, 0.6, np.linspace(0.335, 0.345, args.near)) for cells in args.cells]
+    per_c1 = {}  # c1 -> [points tried by the tridiagonal path, fallbacks]
     for cells, h, gamma, branch, c1, omega in lines:
+        p0, f0 = tri.STATS["points"], tri.STATS["fallback"]
         d = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False).arrays
         f = solve_line(omega, c1, h, gamma, branch, cells=cells, with_mode=False, spectrum=args.method).arrays
         ok = d["status"] == st.OK
@@ -55,12 +57,16 @@ def main():
         diff = np.abs(d["max_re_lambda"][ok] - f["max_re_lambda"][ok])
         worst = max(worst, float(np.max(diff, initial=0.0)))
         flips += int(np.sum((d["leading_imag"][ok] > 1e-7) != (f["leading_imag"][ok] > 1e-7)))
+        tot = per_c1.setdefault(c1, [0, 0])
+        tot[0] += tri.STATS["points"] - p0
+        tot[1] += tri.STATS["fallback"] - f0
     if args.method == "structured":
         cert = 1 - (ss.STATS["dense_start"] + ss.STATS["dense_fallback"]) / max(1, ss.STATS["points"])
     else:
         cert = 1 - tri.STATS["fallback"] / max(1, tri.STATS["points"])
         print("fallbacks by reason: " + ", ".join(f"{k} {v}" for k, v in tri.STATS.items() if k not in
                                                  ("points", "fallback")))
+        print("fallbacks per c1: " + ", ".join(f"c1 = {c1}: {f} of {p}" for c1, (p, f) in sorted(per_c1.items())))
     print(f"{n} points at cells {args.cells}: max |d max Re lambda| {worst:.1e} (target 1e-9), "
           f"{flips} type changes, certified {100 * cert:.1f}% of points (the rest computed densely)")
 

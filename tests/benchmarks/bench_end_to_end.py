@@ -7,12 +7,15 @@ For each lattice size: one ``sweep run SPEC --workers 2 --no-progress`` subproce
 (a fresh store; the wall time from the launch of the CLI to its exit, so interpreter start-up, the cluster's
 start-up, the scheduling and the zarr writes all count), on the Fig. 5 driven grid thinned to
 ``--omega-num`` omega x ``--c1-num`` c1 (c1 from 0.05 to 0.95, so the narrow-gap lines are in), Gamma = 0.04,
-h = 0.05, both branches. The baseline is the paper-style method (``tests/benchmarks/bench_point.py``:
-``scipy.optimize.fsolve`` on the 2M real unknowns with its finite-difference Jacobian, warm-started along
-omega, then a dense ``eig`` of the 2M x 2M linearization), timed in this process on ``--baseline-points``
-omega points of one line (c1 = 0.6, branch -1) and scaled to the grid's points with ideal 2-core parallelism
-(points x time per point / 2): a lower bound on its cost. Prints points/s and the ratios, measured in one
-run; the load average comes with them (the machine may be shared).
+h = 0.05, both branches, ``[verdict] factors = []`` (the paper's method judges no point on larger lattices;
+the verdict's own cost is in ``bench_verdict.py``).
+
+The baseline is the paper-style method of ``tests/benchmarks/bench_point.py``: ``scipy.optimize.fsolve`` on
+the 2M real unknowns with its finite-difference Jacobian, warm-started along omega, then a dense ``eig`` of
+the 2M x 2M linearization. It is timed in this process on ``--baseline-points`` omega points of one line
+(c1 = 0.6, branch -1) and scaled to the grid's points with ideal 2-core parallelism (points x time per
+point / 2): a lower bound on its cost. Prints points/s and the ratios, measured in one run; the load
+average comes with them (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ def spec(store: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) ->
                  "c1": {"start": 0.05, "stop": 0.95, "num": c1_num},
                  "h": [H], "gamma": [GAMMA], "branch": "both"},
         "solver": {"spectrum": spectrum},
+        "verdict": {"factors": []},  # the paper's method has no larger-lattice verdict (docs/verdict.md)
         "run": {"store": str(store), "c1_per_unit": 1},
     }
 
@@ -89,6 +93,7 @@ def main() -> int:
     ap.add_argument("--workdir", default=None)
     args = ap.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-e2e-"))
+    work.mkdir(parents=True, exist_ok=True)
     for k, cells in enumerate(args.cells):
         omega_num, c1_num, bpoints = args.omega_num[k], args.c1_num[k], args.baseline_points[k]
         base = baseline_per_point(cells, bpoints)
