@@ -151,8 +151,8 @@ def test_another_factorization_is_tried_before_the_dense_fallback(monkeypatch):
 @pytest.mark.slow
 def test_narrow_gap_line_at_200_cells_equals_dense():
     """c1 = 0.95 (gap 0.05), 200 cells, both branches, strongly unstable: the reductions lose the spectrum here
-    (eigenvalues off by about 0.05), so those points must be refused after every factorization was tried and
-    computed densely; max Re lambda equals LAPACK's to 1e-9 with the same leading type either way."""
+    (eigenvalues off by about 0.05), so those points must be refused and computed densely; max Re lambda equals
+    LAPACK's to 1e-9 with the same leading type either way."""
     omega = np.array([-0.05, 0.2, 0.45])
     for branch in (1, -1):
         dense = solve_line(omega, 0.95, 0.05, 0.04, branch, cells=200, with_mode=False).arrays
@@ -164,11 +164,13 @@ def test_narrow_gap_line_at_200_cells_equals_dense():
         np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
         assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
         assert tri.STATS["points"] - before["points"] >= ok.sum()
-    # a refused point: every factorization was tried first
+    # a refused point
     a, b, kap, bands = _point(0.95, 0.05, 0.04, 1, 200, 0.45)
     sigma, info = tri.certified_sigma(a, b, kap, bands, 0.04)
     if sigma is None:
-        assert info["reason"] in ("hopeless", "radius", "pairing") and info["candidates"] == tri.MAX_CANDIDATES
+        assert info["reason"] in ("hopeless", "radius", "pairing")
+        if info["reason"] != "hopeless":  # a hopeless reduction ends the search; otherwise every one was tried
+            assert info["candidates"] == tri.MAX_CANDIDATES
     else:
         ref = np.linalg.eigvals(ss.bands_to_dense(bands))
         assert abs(_max_re(sigma, 0.04)[0] - _max_re(ref, 0.04)[0]) <= 1e-9

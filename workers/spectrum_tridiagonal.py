@@ -698,6 +698,8 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
         if sigma is not None:
             info.pop("reason", None)
             return sigma, info
+        if info["reason"] == "hopeless":  # then the others were too wherever measured (c1 = 0.95, 400 cells)
+            break
     return None, info
 
 
@@ -706,7 +708,9 @@ def _certify(z, bands, gamma, tol, exact_zero, info):
 
     A candidate whose first inclusion disks leave more than ``HOPELESS`` of the roots open (its reduction lost
     the spectrum, as on the narrow-gap lines c1 = 0.95, where every candidate's eigenvalues are off by about
-    0.05) is given up at once: polishing from there (Durand-Kerner steps) did not converge on any such point.
+    0.05) is given up at once: polishing from there (Durand-Kerner steps) did not converge on any such point,
+    and the point goes to the dense fallback without trying the other candidates (where one candidate was
+    hopeless, all four were; the retries that certify follow a refused pairing or radius, after polishing).
     """
     m = bands.shape[0]
     re, cx = _pair(z)
