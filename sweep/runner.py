@@ -639,6 +639,142 @@ def resume_campaign(store: str | os.PathLike, **kw) -> CampaignResult:
 __all__ += ["resume_campaign", "PENDING"]
 
 
+# ---------------------------------------------------------------- units that commit into a group of the store
+class GroupRun:
+    """The driver of units that commit into a group of an atlas's store (boundary panels, validation units).
+
+    The same engine as the atlas's units: the store lock, whose run id every task checks before it commits;
+    deterministic task keys (``key(unit)`` and the run id's first 8 digits); every pending unit submitted at
+    once, in its order as the priority (a resumed run is predictable); results taken as they complete. A task
+    is called as ``task(store, unit, options, run_id)`` and commits its own region of the group. Made by
+    :func:`group_run` (a context manager: connects to ``scheduler`` before the store is touched, takes the
+    lock; releases it and closes the client and cluster it made). :meth:`drive` is the synchronous loop;
+    :func:`adrive_group` the same for an asynchronous client (the service).
+    """
+
+    def __init__(self, path, *, workers: int | None, client, dashboard_address: str | None,
+                 say: Callable[[str], None]):
+        self.path = path
+        self.loc = location(path)
+        self.workers = workers
+        self.client = client
+        self.dashboard_address = dashboard_address
+        self.say = say
+        self.lock = st_store.StoreLock(path)
+        self.own_client = self.cluster = None
+        self.threads = 0
+        self.wall_seconds = 0.0
+        self.interrupted = False
+
+    def _client(self):
+        if self.client is None:  # an embedded cluster, started only when there is something to run
+            from distributed import Client
+
+            self.cluster = make_local_cluster(self.workers, dashboard_address=self.dashboard_address)
+            self.own_client = self.client = Client(self.cluster)
+        return self.client
+
+    def drive(self, task: Callable, pending: list, options: dict[str, Any], key: Callable[[Any], str], *,
+              on_finished: Callable[[Any, Any], None], on_failed: Callable[[Any, BaseException | None, str], None],
+              stop=None) -> None:
+        """Run ``task`` for every unit of ``pending``: ``on_finished(unit, value)`` or ``on_failed(unit, exc,
+        status)`` per unit as it completes. ``stop``: as for :func:`run_campaign` (the units in flight are left
+        to the cluster). Ctrl-C cancels the submitted tasks."""
+        from distributed import as_completed
+
+        if not pending:
+            return
+        client = self._client()
+        self.threads = sum(client.nthreads().values())
+        run_id = self.lock.run_id
+        store = self.loc.for_workers()
+        t0 = time.perf_counter()
+        futures, submitted = {}, []
+        for i, unit in enumerate(pending):
+            fut = client.submit(task, store, unit, options, run_id, key=f"{key(unit)}-{run_id[:8]}", pure=False,
+                                priority=len(pending) - i)
+            futures[fut.key] = unit
+            submitted.append(fut)
+        try:
+            for fut in as_completed(submitted):
+                unit = futures[fut.key]
+                if fut.status == "finished":
+                    on_finished(unit, fut.result())
+                else:
+                    on_failed(unit, _exception(fut), fut.status)
+                fut.release()
+                if _stopped(stop):
+                    break
+        except KeyboardInterrupt:
+            self.interrupted = True
+            with contextlib.suppress(Exception):
+                client.cancel(submitted)
+            raise
+        finally:
+            self.wall_seconds = time.perf_counter() - t0
+
+
+@contextlib.contextmanager
+def group_run(path, *, workers: int | None = None, scheduler: str | None = None, client=None,
+              dashboard_address: str | None = ":0", say: Callable[[str], None] | None = _say):
+    """A :class:`GroupRun` on the store at ``path``, holding its lock for the ``with`` block."""
+    run = GroupRun(path, workers=workers, client=client, dashboard_address=dashboard_address,
+                   say=say or (lambda msg: None))
+    if client is None and scheduler is not None:  # a scheduler that refuses us: fail before the store is touched
+        run.own_client = run.client = _connect(scheduler)
+    try:
+        run.lock.acquire()
+        if run.lock.notice:
+            run.say(run.lock.notice)
+        yield run
+    finally:
+        run.lock.release()
+        if run.own_client is not None:
+            with contextlib.suppress(Exception):
+                run.own_client.close(timeout=10)
+        if run.cluster is not None:
+            with contextlib.suppress(Exception):
+                run.cluster.close(timeout=10)
+
+
+async def adrive_group(client, store: str, run_id: str, task: Callable, pending: list, options: dict[str, Any],
+                       key: Callable[[Any], str], on_result: Callable | None = None) -> dict[str, int]:
+    """:meth:`GroupRun.drive` on an asynchronous dask ``client`` (the caller holds the store lock of ``run_id``).
+
+    ``await on_result(unit, value, exc)`` per completed unit (``exc`` None on success). A unit whose future was
+    cancelled (the client lost the scheduler) is not the unit's fault: it is counted as ``cancelled``, not
+    handed to ``on_result``, and stays pending. Returns the counts ``done``, ``failed``, ``cancelled``."""
+    out = {"done": 0, "failed": 0, "cancelled": 0}
+    futures = [client.submit(task, store, u, options, run_id, key=f"{key(u)}-{run_id[:8]}", pure=False,
+                             priority=len(pending) - i) for i, u in enumerate(pending)]
+
+    async def one(fut, unit):
+        try:
+            return unit, await fut, None
+        except Exception as exc:  # noqa: BLE001 - the unit's failure is data for the caller
+            return unit, None, exc
+
+    try:
+        for next_done in asyncio.as_completed([one(f, u) for f, u in zip(futures, pending)]):
+            unit, value, exc = await next_done
+            if exc is not None and (isinstance(exc, asyncio.CancelledError) or "cancelled" in str(exc).lower()):
+                out["cancelled"] += 1
+                continue
+            out["failed" if exc is not None else "done"] += 1
+            if on_result is not None:
+                await on_result(unit, value, exc)
+    finally:
+        with contextlib.suppress(Exception):
+            await client.cancel([f for f in futures if not f.done()])
+        for f in futures:
+            with contextlib.suppress(Exception):
+                f.release()
+    return out
+
+
+__all__ += ["GroupRun", "group_run", "adrive_group"]
+
+
 # ---------------------------------------------------------------- boundary tracing: a second kind of unit
 def run_boundary_unit(store: str, panel, options: dict[str, Any], run_id: str | None) -> dict[str, Any]:
     """The dask task of a :class:`sweep.plan.PanelUnit`: trace one panel's boundaries and commit its group."""
@@ -679,8 +815,6 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
     commit attribute), so a killed tracing resumes with the panels not yet committed and gives the same
     curves. ``retrace``: trace every panel again. ``stop``: as for :func:`run_campaign`.
     """
-    from distributed import as_completed
-
     from sweep import boundaries as bnd
     from sweep.plan import panel_key, panel_units, traceable_panels
 
@@ -695,14 +829,8 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
     plan = make_plan(spec)
     options = bnd.options_doc(finite_size=finite_size, existence=existence, refine=refine)
     ohash = bnd.options_hash(options)
-    own_client = cluster = None
-    if client is None and scheduler is not None:
-        own_client = client = _connect(scheduler)
-    lock = st_store.StoreLock(path)
-    try:
-        lock.acquire()
-        if lock.notice:
-            say(lock.notice)
+    with group_run(path, workers=workers, scheduler=scheduler, client=client, dashboard_address=dashboard_address,
+                   say=say) as run:
         panels = panel_units(plan)
         ready = traceable_panels(plan, st_store.scan(plan, path).states)
         done = set() if retrace else st_store.boundary_panels_done(path, ohash)
@@ -713,38 +841,24 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
             say(f"{result.panels_skipped} of {len(panels)} panels are not complete in the atlas; not traced "
                 f"(`sweep resume {os.fspath(path)}` first)")
         say(f"boundaries: {result.panels_already_done} of {len(ready)} panels traced, {len(pending)} to trace")
-        if pending:
-            if client is None:
-                from distributed import Client
 
-                cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
-                own_client = client = Client(cluster)
-            result.threads = sum(client.nthreads().values())
-            t0 = time.perf_counter()
-            futures, submitted = {}, []
-            for i, p in enumerate(pending):  # in plan order (the priority), so that a resumed run is predictable
-                fut = client.submit(run_boundary_unit, loc.for_workers(), p, options, lock.run_id,
-                                    key=f"{panel_key(plan, p, ohash)}-{lock.run_id[:8]}",
-                                    pure=False, priority=len(pending) - i)
-                futures[fut.key] = p
-                submitted.append(fut)
-            for fut in as_completed(submitted):
-                p = futures[fut.key]
-                if fut.status == "finished":
-                    s = fut.result()
-                    result.panels_traced += 1
-                    result.compute_seconds += s["compute_seconds"]
-                    result.cpu_seconds += s["cpu_seconds"]
-                    result.summaries.append(s)
-                    say(f"panel {p.name} (branch={p.branch}, gamma={p.gamma:g}, h={p.h:g}): {s['curves']} curves, "
-                        f"{s['points']} points, {s['evaluations']} spectra, {s['compute_seconds']:.1f} s")
-                else:
-                    result.panels_failed += 1
-                    say(f"panel {p.name} failed: {_one_line(_exception(fut) or fut.status)}; it stays untraced")
-                fut.release()
-                if _stopped(stop):
-                    break
-            result.wall_seconds = time.perf_counter() - t0
+        def finished(p, s) -> None:
+            result.panels_traced += 1
+            result.compute_seconds += s["compute_seconds"]
+            result.cpu_seconds += s["cpu_seconds"]
+            result.summaries.append(s)
+            say(f"panel {p.name} (branch={p.branch}, gamma={p.gamma:g}, h={p.h:g}): {s['curves']} curves, "
+                f"{s['points']} points, {s['evaluations']} spectra, {s['compute_seconds']:.1f} s")
+
+        def failed(p, exc, status) -> None:
+            result.panels_failed += 1
+            say(f"panel {p.name} failed: {_one_line(exc or status)}; it stays untraced")
+
+        try:
+            run.drive(run_boundary_unit, pending, options, lambda p: panel_key(plan, p, ohash), on_finished=finished,
+                      on_failed=failed, stop=stop)
+        finally:
+            result.threads, result.wall_seconds = run.threads, run.wall_seconds
         traced = st_store.boundary_panels_done(path, ohash)
         tables = [st_store.read_boundary_panel(path, p.name) for p in panels if p.name in traced]
         if tables:
@@ -754,14 +868,6 @@ def run_boundaries(store: str | os.PathLike, *, finite_size: bool = False, exist
             say(f"boundaries: {int(table.sizes['curve'])} curves, {int(table.sizes['point'])} points in "
                 f"{len(tables)} panels; xarray.open_zarr({os.fspath(path)!r}, group='boundaries')")
         return result
-    finally:
-        lock.release()
-        if own_client is not None:
-            with contextlib.suppress(Exception):
-                own_client.close(timeout=10)
-        if cluster is not None:
-            with contextlib.suppress(Exception):
-                cluster.close(timeout=10)
 
 
 __all__ += ["run_boundary_unit", "run_boundaries", "BoundaryResult"]
@@ -805,14 +911,57 @@ def run_validation(store: str | os.PathLike, *, size: int, seed: int = 0, eps=(0
     gives the same table. Another sample or criterion on a validated atlas is refused, naming the options that
     differ, unless ``replace``. ``retry_failed``: run the units committed as failed again.
     """
-    from distributed import as_completed
-
     from sweep import validation as val
-    from sweep.plan import ValidationUnit, validation_key
+    from sweep.plan import validation_key
 
     say = say or (lambda msg: None)
     checked = val.check_options(size=size, seed=seed, eps=eps, T=T, amplitude=amplitude, series=series)
     path = st_store.store_path(store)
+    ds, options, existing = validation_setup(path, checked, replace=replace)
+    ohash = val.options_hash(options)
+    with group_run(path, workers=workers, scheduler=scheduler, client=client, dashboard_address=dashboard_address,
+                   say=say) as run:
+        removed = st_store.remove_partials(path)
+        if removed:
+            say(f"removed {removed} partial chunk file(s) left by killed writers")
+        if validation_template_needed(existing, ohash):
+            st_store.create_validation(path, val.template(ds, options))
+            say(f"validation: created group {st_store.VALIDATION_GROUP!r} ({ohash})")
+        units, pending, (n, k) = validation_pending(path, retry_failed=retry_failed)
+        result = ValidationResult(os.fspath(path), ohash, len(units), len(units) - len(pending))
+        say(f"validation: {n} sample points x {k} eps = {len(units)} units; {result.units_already_done} done, "
+            f"{len(pending)} to run (T = {checked['T']:g}, eps = {', '.join(f'{e:g}' for e in checked['eps'])})")
+
+        def finished(u, s) -> None:
+            result.units_computed += 1
+            result.compute_seconds += s["compute_seconds"]
+            result.cpu_seconds += s["cpu_seconds"]
+
+        def failed(u, exc, status) -> None:
+            say(f"validation unit {u.name} (branch={u.branch}, omega={u.omega:g}, c1={u.c1:g}, "
+                f"eps={u.eps:g}) failed: {_one_line(exc or status)}; committed as failed")
+            if not isinstance(exc, st_store.StaleRunError):
+                st_store.write_validation_unit(path, u, val.failed_arrays(options["series"]), run.lock.run_id)
+            result.units_failed += 1
+
+        try:
+            run.drive(run_validation_unit, pending, options, lambda u: validation_key(ohash, u),
+                      on_finished=finished, on_failed=failed, stop=stop)
+        finally:
+            result.threads, result.wall_seconds, result.interrupted = run.threads, run.wall_seconds, run.interrupted
+        if pending:
+            say(f"validation: {result.units_computed} units run, {result.units_failed} failed in "
+                f"{result.wall_seconds:.1f} s on {result.threads} threads; "
+                f"xarray.open_zarr({os.fspath(path)!r}, group={st_store.VALIDATION_GROUP!r})")
+        return result
+
+
+def validation_setup(path, checked: dict[str, Any], *, replace: bool = False):
+    """The checks of a validation before the store is locked: the atlas, its verdict, an existing validation of
+    other options (refused naming them unless ``replace``). Returns (the atlas dataset, the options document,
+    the existing group's attributes or None). :class:`InputError` naming the field otherwise."""
+    from sweep import validation as val
+
     loc = location(path)
     if not loc.exists("zarr.json"):
         raise InputError(f"`store`: no atlas at {os.fspath(path)!r}")
@@ -834,86 +983,36 @@ def run_validation(store: str | os.PathLike, *, size: int, seed: int = 0, eps=(0
         raise InputError(f"`store`: {os.fspath(path)!r} holds a validation with other options "
                          f"({'; '.join(diffs[:4])}); rerun with the same options to continue it, "
                          f"or `--replace` to start another")
-    own_client = cluster = None
-    if client is None and scheduler is not None:
-        own_client = client = _connect(scheduler)
-    lock = st_store.StoreLock(path)
-    try:
-        lock.acquire()
-        if lock.notice:
-            say(lock.notice)
-        removed = st_store.remove_partials(path)
-        if removed:
-            say(f"removed {removed} partial chunk file(s) left by killed writers")
-        if not complete or existing.get("options_hash") != ohash:
-            st_store.create_validation(path, val.template(ds, options))
-            say(f"validation: created group {st_store.VALIDATION_GROUP!r} ({ohash})")
-        table = st_store.open_validation(path)
-        states = st_store.validation_states(path)
-        n, k = states.shape
-        units = [ValidationUnit((i, j), int(table["branch"].values[i]), float(table["gamma"].values[i]),
-                                float(table["h"].values[i]), float(table["c1"].values[i]),
-                                float(table["omega"].values[i]), float(table["eps"].values[j]))
-                 for i, j in np.ndindex(n, k)]
-        todo = states == 0
-        if retry_failed:
-            todo |= states == val.wv.FAILED
-        pending = [u for u in units if todo[u.index]]
-        result = ValidationResult(os.fspath(path), ohash, len(units), len(units) - len(pending))
-        say(f"validation: {n} sample points x {k} eps = {len(units)} units; {result.units_already_done} done, "
-            f"{len(pending)} to run (T = {checked['T']:g}, eps = {', '.join(f'{e:g}' for e in checked['eps'])})")
-        if pending:
-            if client is None:
-                from distributed import Client
+    return ds, options, existing
 
-                cluster = make_local_cluster(workers, dashboard_address=dashboard_address)
-                own_client = client = Client(cluster)
-            result.threads = sum(client.nthreads().values())
-            t0 = time.perf_counter()
-            futures, submitted = {}, []
-            for i, u in enumerate(pending):  # in sample order (the priority): a resumed run is predictable
-                fut = client.submit(run_validation_unit, loc.for_workers(), u, options, lock.run_id,
-                                    key=f"{validation_key(ohash, u)}-{lock.run_id[:8]}", pure=False,
-                                    priority=len(pending) - i)
-                futures[fut.key] = u
-                submitted.append(fut)
-            try:
-                for fut in as_completed(submitted):
-                    u = futures[fut.key]
-                    if fut.status == "finished":
-                        s = fut.result()
-                        result.units_computed += 1
-                        result.compute_seconds += s["compute_seconds"]
-                        result.cpu_seconds += s["cpu_seconds"]
-                    else:
-                        exc = _exception(fut)
-                        say(f"validation unit {u.name} (branch={u.branch}, omega={u.omega:g}, c1={u.c1:g}, "
-                            f"eps={u.eps:g}) failed: {_one_line(exc or fut.status)}; committed as failed")
-                        if not isinstance(exc, st_store.StaleRunError):
-                            st_store.write_validation_unit(path, u, val.failed_arrays(options["series"]), lock.run_id)
-                        result.units_failed += 1
-                    fut.release()
-                    if _stopped(stop):
-                        break
-            except KeyboardInterrupt:
-                result.interrupted = True
-                with contextlib.suppress(Exception):
-                    client.cancel(submitted)
-                raise
-            finally:
-                result.wall_seconds = time.perf_counter() - t0
-            say(f"validation: {result.units_computed} units run, {result.units_failed} failed in "
-                f"{result.wall_seconds:.1f} s on {result.threads} threads; "
-                f"xarray.open_zarr({os.fspath(path)!r}, group={st_store.VALIDATION_GROUP!r})")
-        return result
-    finally:
-        lock.release()
-        if own_client is not None:
-            with contextlib.suppress(Exception):
-                own_client.close(timeout=10)
-        if cluster is not None:
-            with contextlib.suppress(Exception):
-                cluster.close(timeout=10)
+
+def validation_template_needed(existing: dict[str, Any] | None, ohash: str) -> bool:
+    """Whether the group's template must be (re)written: none yet, cut short, or of other options."""
+    from sweep.validation import TEMPLATE_ATTR
+
+    return existing is None or existing.get(TEMPLATE_ATTR) != "complete" or existing.get("options_hash") != ohash
+
+
+def validation_pending(path, *, retry_failed: bool = False) -> tuple[list, list, tuple[int, int]]:
+    """Every :class:`sweep.plan.ValidationUnit` of the group at ``path`` (sample-major), those to run, and the
+    group's (samples, eps) shape."""
+    from sweep import validation as val
+    from sweep.plan import ValidationUnit
+
+    table = st_store.open_validation(path)
+    states = st_store.validation_states(path)
+    n, k = states.shape
+    units = [ValidationUnit((i, j), int(table["branch"].values[i]), float(table["gamma"].values[i]),
+                            float(table["h"].values[i]), float(table["c1"].values[i]),
+                            float(table["omega"].values[i]), float(table["eps"].values[j]))
+             for i, j in np.ndindex(n, k)]
+    todo = states == 0
+    if retry_failed:
+        todo |= states == val.wv.FAILED
+    return units, [u for u in units if todo[u.index]], (n, k)
+
+
+__all__ += ["validation_setup", "validation_template_needed", "validation_pending"]
 
 
 __all__ += ["run_validation_unit", "run_validation", "ValidationResult"]
