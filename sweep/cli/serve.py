@@ -116,7 +116,14 @@ def register(subparsers) -> None:
     li.set_defaults(func=_token_list)
 
     p = subparsers.add_parser("submit", help="submit a campaign spec to a service")
-    p.add_argument("spec", metavar="SPEC", help="campaign spec (.toml or .json)")
+    p.add_argument("spec", metavar="SPEC", nargs="?", help="campaign spec (.toml or .json); with --grows, "
+                                                           "optional: a spec of the grown grid")
+    p.add_argument("--grows", metavar="ID", help="grow the atlas of your campaign ID: its grid plus the values of "
+                                                 "SPEC and of --gamma/--h/--c1/--omega/--branch (docs/extend.md)")
+    for axis in _GROW_AXES:
+        p.add_argument(f"--{axis}", metavar="V,...", default=None,
+                       help=f"with --grows: {axis} values to add (comma-separated" + (", or both)" if axis == "branch"
+                                                                                       else ")"))
     p.add_argument("--priority", type=int, default=0, help="higher starts first among your campaigns")
     p.add_argument("--idempotency-key", metavar="KEY", help="resending with the same key never makes a second one")
     _client_options(p)
@@ -352,9 +359,13 @@ def _client_error(exc) -> int:
 def _submit(args) -> int:
     from sweep.service.client import ServiceError
 
+    add = _grow_values(args)  # bad values: exit 2 before the service is asked
     with _client(args) as c:
         try:
-            camp = c.submit(Path(args.spec), priority=args.priority, idempotency_key=args.idempotency_key)
+            if args.grows is None:
+                camp = c.submit(Path(args.spec), priority=args.priority, idempotency_key=args.idempotency_key)
+            else:
+                camp = _submit_growth(c, args, add)
         except ServiceError as exc:
             return _client_error(exc)
     if args.json:
@@ -364,6 +375,41 @@ def _submit(args) -> int:
         print(f"submitted {camp['id']} ({camp['state']}, {camp['progress']['points_total']:,} points); "
               f"follow it with `sweep watch {camp['id']}`", file=sys.stderr, flush=True)
     return 0
+
+
+_GROW_AXES = ("branch", "gamma", "h", "c1", "omega")
+
+
+def _grow_values(args) -> dict[str, list[float]]:
+    """The checked ``--AXIS`` values of ``sweep submit`` (only with ``--grows``), or InputError (exit 2)."""
+    from sweep.cli.extend import parse_values
+
+    add = {axis: parse_values(axis, getattr(args, axis)) for axis in _GROW_AXES if getattr(args, axis) is not None}
+    if args.grows is None and add:
+        raise InputError(f"`--{next(iter(add))}` adds values to the grid of a campaign: give the campaign with "
+                         f"`--grows ID`")
+    if args.grows is None and args.spec is None:
+        raise InputError("`SPEC`: give a campaign spec (.toml or .json), or `--grows ID` with the values to add")
+    return add
+
+
+def _submit_growth(c, args, add: dict[str, list[float]]) -> dict:
+    """``sweep submit --grows ID``: the campaign's spec grown by SPEC and the values (checked here, as
+    ``sweep extend`` checks them: exit 2 naming the fields), sent as JSON to ``POST /campaigns?grows=ID``."""
+    from sweep.extend import grown_spec
+    from sweep.spec import load_spec, parse_spec
+
+    target = load_spec(args.spec) if args.spec else None
+    parent = parse_spec(c.request("GET", f"/campaigns/{args.grows}")["spec"])
+    grown = grown_spec(parent, target, add)
+    if grown.shape == parent.shape:
+        raise InputError(f"`--grows`: nothing to add to the grid of campaign {args.grows} (give new values with "
+                         f"--gamma, --h, --c1, --omega, --branch or a SPEC of the grown grid)")
+    body = grown.to_json_dict()
+    body["run"].pop("store", None)  # the service names the grown atlas itself
+    headers = {"Idempotency-Key": args.idempotency_key} if args.idempotency_key else {}
+    return c.request("POST", "/campaigns", json=body, headers=headers,
+                     params={"priority": args.priority, "grows": args.grows})
 
 
 def _campaigns(args) -> int:
