@@ -846,6 +846,10 @@ def create_app(config: ServiceConfig) -> FastAPI:
                         responses=_responses)
     routes_boundaries.install(app, API_PREFIX, user_dep=UserDep, visible=visible, db=db, dispatcher=dispatcher,
                               problem=ProblemError, responses=_responses)
+    from sweep.service import routes_validation  # validation in the Klein-Gordon chain, on the engine
+
+    routes_validation.install(app, API_PREFIX, user_dep=UserDep, visible=visible, db=db, dispatcher=dispatcher,
+                              problem=ProblemError, responses=_responses)
 
     def stream_refusal(authorization: str | None) -> bytes | None:
         """The 429 body for a user already at the stream cap (None: let the route decide)."""
