@@ -26,7 +26,7 @@ import numpy as np
 import psutil
 import pytest
 
-from tests.test_service_support import Service, free_port
+from tests.test_service_support import Service, unreachable_scheduler
 
 pytestmark = pytest.mark.slow
 
@@ -86,49 +86,50 @@ def _health_until(client: httpx.Client, done, n_max: int, proc: psutil.Process) 
 
 
 def test_first_summary_of_a_big_atlas_does_not_stall_the_loop(tmp_path):
-    svc = Service(tmp_path / "state", "--scheduler", f"tcp://127.0.0.1:{free_port()}", "--max-running", "0")
-    try:
-        svc.start(connected=False, timeout=180)
-        with svc.client(timeout=300) as c:
-            cid, store = submit_big(svc, c)
-            service = psutil.Process(svc.proc.pid)
-            warm_until = time.monotonic() + 2  # the service settles after the submission
-            _health_until(c, lambda: time.monotonic() > warm_until, 3000, service)
-            # quiet: as many /health requests as the service answers in a few seconds
-            quiet_until = time.monotonic() + 5
-            quiet, quiet_cpu = _health_until(c, lambda: time.monotonic() > quiet_until, 3000, service)
-            answer: dict = {}
+    with unreachable_scheduler() as scheduler:
+        svc = Service(tmp_path / "state", "--scheduler", scheduler, "--max-running", "0")
+        try:
+            svc.start(connected=False, timeout=180)
+            with svc.client(timeout=300) as c:
+                cid, store = submit_big(svc, c)
+                service = psutil.Process(svc.proc.pid)
+                warm_until = time.monotonic() + 2  # the service settles after the submission
+                _health_until(c, lambda: time.monotonic() > warm_until, 3000, service)
+                # quiet: as many /health requests as the service answers in a few seconds
+                quiet_until = time.monotonic() + 5
+                quiet, quiet_cpu = _health_until(c, lambda: time.monotonic() > quiet_until, 3000, service)
+                answer: dict = {}
 
-            def ask() -> None:
-                with svc.client(timeout=600) as s:
-                    answer["r"] = s.get(f"/campaigns/{cid}/summary")
+                def ask() -> None:
+                    with svc.client(timeout=600) as s:
+                        answer["r"] = s.get(f"/campaigns/{cid}/summary")
 
-            asker = threading.Thread(target=ask)
-            asker.start()
-            during, during_cpu = _health_until(c, lambda: not asker.is_alive(), 20000, service)
-            asker.join(600)
-        r = answer["r"]
-        assert r.status_code == 200, r.text
-        assert len(r.json()["rows"]) == 1600
-        assert all(row["computed"] == 0 and row["points"] == 32 for row in r.json()["rows"])
-        assert during.size >= 50, during.size  # the summary took a while: the probe saw it
-        q99, d99 = np.percentile(quiet, 99), np.percentile(during, 99)
-        computed = [line for line in svc.log().splitlines() if f"summary of atlas {store.name[:12]}" in line]
-        assert len(computed) == 1, computed
-        seconds = float(computed[0].split(" computed in ")[1].split()[0])
-        # the service's own CPU during the summary beyond what its /health answers cost when quiet
-        extra_cpu = during_cpu - quiet_cpu / quiet.size * during.size
-        qs, ds = _stalled(quiet), _stalled(during)
-        print(f"/health quiet n {quiet.size} p99 {q99:.1f} max {quiet.max():.1f} ms; during the summary "
-              f"n {during.size} p99 {d99:.1f} max {during.max():.1f} ms; "
-              f"stalled share {qs:.4f} -> {ds:.4f}; summary {seconds:.1f} s; "
-              f"service CPU quiet {quiet_cpu:.2f} s, during {during_cpu:.2f} s, extra {extra_cpu:.2f} s")
-        # The bounds, with slack for a loaded machine (single runs at load average 15-19 on 2 cores): in a
-        # thread of the service (before), the probe spent 9.9 % of its time waiting beyond 50 ms per request
-        # (p99 12 -> 105 ms; another run 9 -> 101 ms); in a process of its own, 0.1 % (p99 6 -> 11 ms).
-        # (Before the two slowest requests of each phase were left out: one run of each kind had a single
-        # 0.5-1.5 s wait for a core in one phase.)
-        assert ds <= 2 * qs + 0.02, f"/health waited beyond 50 ms for {ds:.1%} of the time (quiet: {qs:.1%})"
-        assert d99 <= 3 * q99 + 20, f"/health p99 {q99:.1f} ms quiet, {d99:.1f} ms during the first summary"
-    finally:
-        svc.stop()
+                asker = threading.Thread(target=ask)
+                asker.start()
+                during, during_cpu = _health_until(c, lambda: not asker.is_alive(), 20000, service)
+                asker.join(600)
+            r = answer["r"]
+            assert r.status_code == 200, r.text
+            assert len(r.json()["rows"]) == 1600
+            assert all(row["computed"] == 0 and row["points"] == 32 for row in r.json()["rows"])
+            assert during.size >= 50, during.size  # the summary took a while: the probe saw it
+            q99, d99 = np.percentile(quiet, 99), np.percentile(during, 99)
+            computed = [line for line in svc.log().splitlines() if f"summary of atlas {store.name[:12]}" in line]
+            assert len(computed) == 1, computed
+            seconds = float(computed[0].split(" computed in ")[1].split()[0])
+            # the service's own CPU during the summary beyond what its /health answers cost when quiet
+            extra_cpu = during_cpu - quiet_cpu / quiet.size * during.size
+            qs, ds = _stalled(quiet), _stalled(during)
+            print(f"/health quiet n {quiet.size} p99 {q99:.1f} max {quiet.max():.1f} ms; during the summary "
+                  f"n {during.size} p99 {d99:.1f} max {during.max():.1f} ms; "
+                  f"stalled share {qs:.4f} -> {ds:.4f}; summary {seconds:.1f} s; "
+                  f"service CPU quiet {quiet_cpu:.2f} s, during {during_cpu:.2f} s, extra {extra_cpu:.2f} s")
+            # The bounds, with slack for a loaded machine (single runs at load average 15-19 on 2 cores): in a
+            # thread of the service (before), the probe spent 9.9 % of its time waiting beyond 50 ms per request
+            # (p99 12 -> 105 ms; another run 9 -> 101 ms); in a process of its own, 0.1 % (p99 6 -> 11 ms).
+            # (Before the two slowest requests of each phase were left out: one run of each kind had a single
+            # 0.5-1.5 s wait for a core in one phase.)
+            assert ds <= 2 * qs + 0.02, f"/health waited beyond 50 ms for {ds:.1%} of the time (quiet: {qs:.1%})"
+            assert d99 <= 3 * q99 + 20, f"/health p99 {q99:.1f} ms quiet, {d99:.1f} ms during the first summary"
+        finally:
+            svc.stop()
