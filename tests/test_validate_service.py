@@ -75,6 +75,11 @@ def test_a_validation_through_the_service_equals_run_validation(svc, tmp_path):
         other = alice.post(f"/campaigns/{cid}/validation", json=dict(OPTIONS, seed=2))
         assert other.status_code == 409 and other.json()["type"].endswith("/cannot-validate"), other.text
         assert "--seed" in other.json()["detail"] and str(path) not in other.text  # no server path leaks
+        # the campaign succeeded, yet its validation group is rewritten by a validation with other options
+        # (--replace): its files are served to be revalidated, never as immutable
+        key = next(f["key"] for f in alice.get(f"/campaigns/{cid}/zarr").json()["files"]
+                   if f["key"].startswith("validation/"))
+        assert "no-cache" in alice.get(f"/campaigns/{cid}/zarr/{key}").headers["cache-control"]
 
     result = run_validation(copy, **OPTIONS, workers=1, say=None)
     assert result.units_computed == 4

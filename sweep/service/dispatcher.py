@@ -80,6 +80,20 @@ class Run:
     reason: str = ""
 
 
+class Holds(Counter):
+    """Spec hashes held by the jobs that write into their atlas outside a campaign, counted per hash: ``add`` one
+    hold, ``discard`` one; a hash is ``in`` it while any hold remains."""
+
+    def add(self, key: str) -> None:
+        self[key] += 1
+
+    def discard(self, key: str) -> None:
+        if self[key] <= 1:
+            self.pop(key, None)
+        else:
+            self[key] -= 1
+
+
 class Dispatcher:
     TRANSIENT_RETRIES = 8  # runs in a row that may end in a transient error before the campaign fails
 
@@ -92,7 +106,9 @@ class Dispatcher:
         self.transient: dict[str, int] = {}  # campaign -> runs in a row that ended in a transient error
         self.not_before: dict[str, float] = {}  # campaign -> when it may start again (after a transient error)
         self.closing = False
-        self.tracing: set[str] = set()  # spec hashes whose atlas is being traced (routes_boundaries): not started
+        # spec hashes whose atlas is being traced or validated (routes_boundaries, routes_validation): not started;
+        # counted, so that one of two overlapping holds ending (a refused second one) does not free the other
+        self.tracing = Holds()
         self._wake = asyncio.Event()
         self._waiters: set[asyncio.Future] = set()
         self._tasks: list[asyncio.Task] = []
@@ -371,7 +387,7 @@ class Dispatcher:
         free = self.config.max_running - len(running)
         if free <= 0:
             return
-        busy = {r["spec_hash"] for r in running} | self.tracing
+        busy = {r["spec_hash"] for r in running} | set(self.tracing)
         queued = [r for r in self.db.query("SELECT id, owner, priority, number, spec_hash FROM campaigns "
                                            "WHERE state = 'queued' AND cancel_requested = 0")
                   if r["spec_hash"] not in busy and self.not_before.get(r["id"], 0) <= time.monotonic()]

@@ -34,7 +34,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,254}$")
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
 IMMUTABLE = "private, max-age=31536000, immutable"
 REVALIDATE = "private, no-cache"
-REWRITTEN_GROUPS = ("boundaries", "boundary_panels")  # groups a later `boundaries` tracing replaces
+REWRITTEN_GROUPS = ("boundaries", "boundary_panels", "validation")  # groups a later tracing or validation replaces
 _digests: dict[tuple, str] = {}
 
 
@@ -125,7 +125,7 @@ def atlas_router(prefix: str, user_dep, visible: Callable[[str, Any], dict[str, 
 
     def cache_control(row: dict[str, Any], key: str) -> str:
         done = row["state"] == "succeeded" and not row["units_failed"] and not row["resubmit_requested"]
-        # the traced boundaries' groups are rewritten by a tracing with other options (or a retrace)
+        # the traced boundaries' and the validation's groups are rewritten by a run with other options (or a rerun)
         rewritten = key.rsplit("/", 1)[-1] == "zarr.json" or key.split("/", 1)[0] in REWRITTEN_GROUPS
         return IMMUTABLE if done and not rewritten else REVALIDATE
 
