@@ -234,6 +234,9 @@ def read_spec(path) -> CampaignSpec:
     """The spec stored in an atlas (its ``run.store`` replaced by ``path``)."""
     attrs = read_attrs(path)
     if "sweep_spec" not in attrs:
+        info = read_lock(path)
+        if info and stale_reason(info) is None:  # a live run is making this atlas: its attributes come next
+            raise StoreError(_locked_message(path, info))
         raise StoreError(f"{_name(path)!r} is not a sweep atlas (no `sweep_spec` attribute)")
     return parse_spec(json.loads(attrs["sweep_spec"])).with_store(_name(path))
 

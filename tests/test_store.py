@@ -296,3 +296,23 @@ def test_a_lock_of_another_pid_namespace_is_not_judged_by_our_pids(template):
     broken = st_store.StoreLock(path, break_lock=True).acquire()
     assert "broken on request" in broken.notice
     broken.release()
+
+
+def test_a_store_being_made_by_a_live_run_is_named_locked_not_a_non_atlas(tmp_path):
+    """Between the run's lock and its template's attributes a store has a zarr.json and no spec: `sweep resume`
+    (and status, show) must say that another run is writing it, not that it is no sweep atlas."""
+    import zarr
+
+    from sweep import store as st
+    from sweep.errors import StoreError
+
+    path = tmp_path / "atlas.zarr"
+    zarr.open_group(str(path), mode="w")
+    with pytest.raises(StoreError, match="is not a sweep atlas"):
+        st.read_spec(path)
+    lock = st.StoreLock(path).acquire()
+    try:
+        with pytest.raises(StoreError, match="being written by another run"):
+            st.read_spec(path)
+    finally:
+        lock.release()
