@@ -222,7 +222,8 @@ class DaskProcesses:
     The port is a :class:`tests.ports.PortReservation` held from here to :meth:`stop`: the scheduler listens
     on it in each of its lives, and in between it is nobody else's (connections are refused)."""
 
-    def __init__(self, workdir: Path, nworkers: int = 2):
+    def __init__(self, workdir: Path, nworkers: int = 2, env: dict[str, str] | None = None):
+        self.env = dict(env or {})  # extra environment of the scheduler and workers (a unit gate's PYTHONPATH)
         self.reservation = PortReservation()
         self.port = self.reservation.port
         self.address = f"tcp://127.0.0.1:{self.port}"
@@ -235,10 +236,11 @@ class DaskProcesses:
         log = open(self.workdir / "dask.log", "a")
         self.scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(self.port),
                                            "--dashboard-address", "127.0.0.1:0", "--no-show"],
-                                          env=child_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                                          env=child_env(**self.env), stdout=log, stderr=subprocess.STDOUT,
+                                          start_new_session=True)
         self.worker = subprocess.Popen([str(dask), "worker", self.address, "--nworkers", str(self.nworkers),
                                         "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
-                                        "--memory-limit", "0"], env=child_env(), stdout=log,
+                                        "--memory-limit", "0"], env=child_env(**self.env), stdout=log,
                                        stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
         log.close()
         self.procs += [self.scheduler, self.worker]
