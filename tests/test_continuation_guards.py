@@ -175,3 +175,37 @@ def test_the_power_guard_of_the_omega_lines_rejects_the_jump_on_its_own():
     settings.max_corrector_ratio = np.inf
     hits, rep = _run(problem, settings)
     _assert_jump_rejected(hits, rep, *_small_step_reference())
+
+
+@pytest.mark.parametrize("method", ["phase-locked", "general"])
+def test_a_point_whose_corrector_lands_on_the_trivial_state_is_not_converged(monkeypatch, method):
+    """psi = 0 solves eq:stationary_system at every omega, so a corrector that lands there has converged, to a
+    state that is no edge state: ``solve_line`` must record the point as ``not_converged`` (NaN variables, the
+    reason in its state), never ``ok``. Produced by a continuation that, at one target, hands back what Newton
+    finds from psi = 0 there (the trivial state, a true converged solution); the other points are untouched."""
+    import workers.states as states_mod
+    from workers.continuation import Hit
+    from workers.newton import banded_solver, newton
+
+    class LandsOnZeroAtTarget2(Continuation):
+        def __iter__(self):
+            for hit in super().__iter__():
+                if hit.index == 2:
+                    prob = self.problem
+                    r = newton(functools.partial(prob.residual, p=hit.p), functools.partial(prob.jacobian, p=hit.p),
+                               banded_solver(*prob.bands), np.zeros_like(hit.x))
+                    assert r.converged and not r.x.any()
+                    hit = Hit(hit.index, hit.p, r.x, r)
+                yield hit
+
+    omega = np.linspace(0.1, 0.4, 5)  # branch +1 at (h, Gamma) = (0.05, 0.04): onset at omega = chi = 0.03
+    ref = states_mod.solve_line(omega, 0.5, 0.05, 0.04, 1, cells=12, method=method).arrays
+    assert (ref["status"] == st.OK).all()
+    monkeypatch.setattr(states_mod, "Continuation", LandsOnZeroAtTarget2)
+    line = states_mod.solve_line(omega, 0.5, 0.05, 0.04, 1, cells=12, method=method, keep_states=True)
+    a = line.arrays
+    np.testing.assert_array_equal(a["status"], [st.OK, st.OK, st.NOT_CONVERGED, st.OK, st.OK])
+    for name in ("power", "max_re_lambda", "localization", "edge_amplitude"):
+        assert np.isnan(a[name][2]), name
+        assert_allclose(np.delete(a[name], 2), np.delete(ref[name], 2), rtol=0, atol=0, err_msg=name)
+    assert "trivial state" in line.states[2].message
