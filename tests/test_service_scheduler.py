@@ -67,6 +67,10 @@ def test_losing_the_scheduler_requeues_and_finishes_later(tmp_path):
         assert states == ["running", "queued", "running", "succeeded"]
         lost = next(e for e in evs if e["type"] == "state" and e["data"]["state"] == "queued")
         assert "scheduler" in lost["data"]["reason"]
+        # the second run computed exactly the units not committed before the kill (the held fourth among them)
+        computed = [e["data"]["unit"] for e in evs if e["type"] == "unit" and e["seq"] > lost["seq"]]
+        assert not set(computed) & set(released), "a committed unit was computed again"
+        assert len(computed) == len(set(computed)) == camp["progress"]["units_total"] - len(released)
         assert not any(e["data"]["failed"] for e in evs if e["type"] == "unit")
         assert camp["progress"]["units_failed"] == 0
         import xarray as xr
