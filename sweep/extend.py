@@ -18,8 +18,11 @@ ordinary units of the grown spec by the ordinary runner (:class:`sweep.runner.Ca
 
 No rename is needed, so it is as safe on an object store as on a local disk. A unit of the grown grid that
 holds any new value (a new (branch, gamma, h) panel, a c1 block holding an inserted c1 value) is pending and
-computed by the runner; a unit built from failed or uncommitted old points is computed too. A new omega value
-changes every omega line (a unit is a whole continuation along omega): every unit is computed again.
+computed by the runner; a unit built from uncommitted old points is computed too. An old unit committed as
+failed is data like a done one: when it is the whole of a unit of the grown grid it is kept or moved, and stays
+failed (``--retry-failed`` computes it again, as for ``sweep resume``); a grown unit made of parts of old units is
+copied only if every part is done. A new omega value changes every omega line (a unit is a whole continuation
+along omega): every unit is computed again.
 The traced ``boundaries`` groups belong to the old panels and are removed (``sweep boundaries`` traces again).
 The history of extensions is the JSON list in the root attribute ``sweep_extensions``.
 """
@@ -37,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from sweep.errors import InputError, StoreError
-from sweep.plan import DONE, Plan, make_plan
+from sweep.plan import DONE, FAILED, Plan, make_plan
 from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
 from sweep.storage import Location, location
 from sweep.store import EXTEND_JOURNAL_NAME
@@ -175,7 +178,7 @@ class Layout:
     new: Plan
     kept: list[tuple[int, ...]]  # new unit index == old unit index, same values: the chunk files stay
     copied: list[tuple[tuple[int, ...], tuple[int, int, int, int, int]]]  # new index, (ob, og, oh, c1 start, stop)
-    computed: int  # units of the grown plan left pending (new values, or old points not committed)
+    computed: int  # units of the grown plan left pending (new values, old points not committed or failed parts)
 
 
 def _index_map(old: np.ndarray, new: np.ndarray) -> np.ndarray:
@@ -200,11 +203,16 @@ def plan_layout(old: Plan, new: Plan, old_states: np.ndarray) -> Layout:
             computed += 1
             continue
         blocks = np.unique(oc // cpu)
-        if not (old_states[ob, og, oh, blocks] == DONE).all():
-            computed += 1  # failed or not computed in the atlas: computed as a unit of the grown grid
-            continue
         start, stop = int(oc[0]), int(oc[-1]) + 1  # contiguous: a new value between them would be in this block
         old_unit = old.unit((ob, og, oh, start // cpu))
+        states = old_states[ob, og, oh, blocks]
+        whole = len(blocks) == 1 and (start, stop) == (old_unit.c1_start, old_unit.c1_stop)
+        # a unit committed as failed is data, as a done one is: kept (or moved) when it is the whole of the new
+        # unit, so that the grown unit is what it would be from scratch (a `--retry-failed` run computes it again);
+        # a new unit made of parts of old units is computed unless every part is done
+        if not ((states == DONE).all() or (whole and states[0] == FAILED)):
+            computed += 1  # not computed in the atlas, or a failed part of a new block: computed
+            continue
         if (ob, og, oh, start // cpu) == unit.index and (start, stop) == (old_unit.c1_start, old_unit.c1_stop):
             kept.append(unit.index)
         else:
