@@ -999,7 +999,7 @@ def validation_pending(path, *, retry_failed: bool = False) -> tuple[list, list,
     from sweep import validation as val
     from sweep.plan import ValidationUnit
 
-    table = st_store.open_validation(path)
+    table = st_store.open_validation(path, ["branch", "gamma", "h", "c1", "omega"])
     states = st_store.validation_states(path)
     n, k = states.shape
     units = [ValidationUnit((i, j), int(table["branch"].values[i]), float(table["gamma"].values[i]),

@@ -953,8 +953,11 @@ def write_validation_unit(path, unit, arrays: dict[str, np.ndarray], run_id: str
     group[COMMIT][i: i + 1, j: j + 1] = arrays[COMMIT]
 
 
-def open_validation(path):
-    """The ``validation`` group as an ``xarray.Dataset`` (loaded), or None if the atlas was never validated."""
+def open_validation(path, variables: list[str] | None = None):
+    """The ``validation`` group as an ``xarray.Dataset`` (loaded), or None if the atlas was never validated.
+
+    ``variables``: load only these (and the coordinates); on an object store every chunk is a request, and the
+    driver needs only the per-sample variables to list the units, not every unit's figures and series."""
     import xarray as xr
 
     loc = location(path)
@@ -962,7 +965,10 @@ def open_validation(path):
         return None
     ctx = _quiet_zarr()
     try:
-        return xr.open_zarr(loc.zarr_store(read_only=True), group=VALIDATION_GROUP, consolidated=True).load()
+        ds = xr.open_zarr(loc.zarr_store(read_only=True), group=VALIDATION_GROUP, consolidated=True)
+        if variables is not None:  # every coordinate kept (eps, step too)
+            ds = ds.drop_vars([name for name in ds.data_vars if name not in set(variables)])
+        return ds.load()
     finally:
         ctx.__exit__(None, None, None)
 
