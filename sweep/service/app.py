@@ -28,10 +28,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse
 from fastapi.security import HTTPBearer
 from pydantic import ValidationError
-from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from sweep.errors import SpecError
@@ -41,6 +40,7 @@ from sweep.service.config import ServiceConfig
 from sweep.service.db import ACTIVE, TERMINAL, Database
 from sweep.service.dispatcher import Dispatcher, fair_order
 from sweep.service.guard import one_line
+from sweep.service.streams import EventStreams
 from sweep.service.summaries import BrokenProcessPool, SummaryProcess
 from sweep.spec import CampaignSpec, canonical_json, estimate_size, loads_spec_text, parse_spec, spec_hash
 
@@ -159,6 +159,7 @@ def campaign_model(row: dict[str, Any]) -> m.Campaign:
 
 
 AUTH_RECHECK_SECONDS = 1.0  # a long poll or an event stream checks its token again at least this often
+CAMPAIGN_POLL = f"GET {API_PREFIX}/campaigns/{{id}}?wait="  # what a client refused a stream may poll instead
 
 
 class BoundedCache:
@@ -290,8 +291,10 @@ def create_app(config: ServiceConfig) -> FastAPI:
     # and database work uses (six summaries there held another user's first unit back by minutes), and
     # never on the event loop's GIL (sweep.service.summaries)
     summary_process = SummaryProcess(nice=config.worker_nice)
-    streams: Counter[str] = Counter()  # user -> their open event streams
     stream_max_seconds = float(os.environ.get("SWEEP_SERVE_STREAM_MAX_SECONDS", config.stream_max_seconds))
+    # the open event streams per user, capped; both kinds of stream are opened through it
+    streams = EventStreams(cap=config.user_max_streams, retry_after=config.retry_after,
+                           max_seconds=stream_max_seconds, authenticate=current_user, problem=ProblemError)
     page_max_bytes = int(os.environ.get("SWEEP_SERVE_PAGE_MAX_BYTES", config.page_max_bytes))
 
     @contextlib.asynccontextmanager
@@ -644,26 +647,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         if "text/event-stream" in request.headers.get("accept", ""):
             start = int(last_event_id) if last_event_id and last_event_id.isdigit() and len(last_event_id) < 19 \
                 else after
-            open_now = streams[user.name]
-            if open_now >= config.user_max_streams:
-                raise ProblemError(429, "Too many event streams", f"{user.name} has {open_now} open event streams; "
-                                   f"the cap is {config.user_max_streams} (close one, or poll "
-                                   f"`GET {API_PREFIX}/campaigns/{{id}}?wait=`)", kind="cap",
-                                   headers={"Retry-After": str(config.retry_after)})
-            streams[user.name] += 1
-            released = False
-
-            def release() -> None:  # once, from the stream's end or the response's (whichever runs)
-                nonlocal released
-                if not released:
-                    released = True
-                    streams[user.name] -= 1
-                    if streams[user.name] <= 0:
-                        del streams[user.name]
-
-            return StreamingResponse(_stream(cid, user, start, request, release), media_type="text/event-stream",
-                                     headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-                                     background=BackgroundTask(release))
+            return streams.response(user.name, request, functools.partial(_stream_events, cid, start, request),
+                                    poll=CAMPAIGN_POLL)
         # a page stops at `limit` events or at about `page_max_bytes` (at least one event), whichever comes first:
         # a thousand events with big data (failure messages) are several pages, not megabytes on the loop
         items, size, last = [], 0, after
@@ -678,29 +663,13 @@ def create_app(config: ServiceConfig) -> FastAPI:
         return Response(f'{{"campaign_id":{json.dumps(cid)},"events":[{",".join(items)}],"last_seq":{last},'
                         f'"finished":{json.dumps(finished)}}}', media_type="application/json")
 
-    async def _stream(cid: str, user: User, last: int, request: Request, release):
-        try:
-            async for chunk in _stream_events(cid, user, last, request):
-                yield chunk
-        finally:
-            release()
-
-    async def _stream_events(cid: str, user: User, last: int, request: Request):
-        """The events of a campaign as they come. The stream ends: at the campaign's end (``event: end``),
-        when its token is revoked or expires (checked every second), or after ``stream_max_seconds`` (a
-        client reconnects with ``Last-Event-ID`` and misses nothing): a stream never outlives its token,
-        and one on a campaign that stays queued is bounded too."""
-        yield "retry: 2000\n\n"
-        closes = time.monotonic() + stream_max_seconds
+    async def _stream_events(cid: str, last: int, request: Request, closes: float):
+        """The events of a campaign as they come. The stream ends at the campaign's end (``event: end``), or
+        where :class:`sweep.service.streams.EventStreams` ends every stream (at a None: its token revoked or
+        expired, checked every second; after ``stream_max_seconds``)."""
         quiet_since = time.monotonic()
         while True:
-            try:
-                current_user(request)
-            except ProblemError:
-                yield "event: error\ndata: {\"status\": 401, \"detail\": \"the token was revoked or expired\"}\n\n"
-                return
-            if time.monotonic() > closes:
-                return
+            yield None
             evs = db().events(cid, last, 500)
             for e in evs:
                 payload = json.dumps({"seq": e["seq"], "time": e["time"], "type": e["type"], "data": e["data"]})
@@ -822,12 +791,18 @@ def create_app(config: ServiceConfig) -> FastAPI:
             return m.Version(sweep=full.sweep, api=full.api, python=None, packages={})
         return full
 
-    def poll_lookup(cid: str, authorization: str | None) -> bytes | None:
+    def fast_user(authorization: str | None) -> User | None:
+        """The user of a valid token for the fast path (None: the route answers, as it would)."""
         if "db" not in db_holder:
             return None
         try:
-            user = authenticate(db(), authorization)
+            return authenticate(db(), authorization)
         except AuthError:
+            return None
+
+    def poll_lookup(cid: str, authorization: str | None) -> bytes | None:
+        user = fast_user(authorization)
+        if user is None:
             return None
         row = db().campaign(cid)
         if row is None or (row["owner"] != user.name and not user.admin):
@@ -840,9 +815,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
     routes_dashboard.install(app, API_PREFIX, UserDep, visible, ProblemError, _responses)
     from sweep.service import routes_boundaries, routes_live  # the live list stream; boundaries on the engine
 
-    routes_live.install(app, API_PREFIX, user_dep=UserDep, current_user=current_user, db=db, dispatcher=dispatcher,
-                        config=config, streams=streams, campaign_json=_campaign_json, problem=ProblemError,
-                        stream_max_seconds=stream_max_seconds, recheck_seconds=AUTH_RECHECK_SECONDS,
+    routes_live.install(app, API_PREFIX, user_dep=UserDep, db=db, dispatcher=dispatcher, config=config,
+                        streams=streams, campaign_json=_campaign_json, recheck_seconds=AUTH_RECHECK_SECONDS,
                         responses=_responses)
     routes_boundaries.install(app, API_PREFIX, user_dep=UserDep, visible=visible, db=db, dispatcher=dispatcher,
                               problem=ProblemError, responses=_responses)
@@ -853,19 +827,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     def stream_refusal(authorization: str | None) -> bytes | None:
         """The 429 body for a user already at the stream cap (None: let the route decide)."""
-        if "db" not in db_holder:
-            return None
-        try:
-            user = authenticate(db(), authorization)
-        except AuthError:
-            return None
-        open_now = streams[user.name]
-        if open_now < config.user_max_streams:
-            return None
-        return json.dumps({"type": "https://sweep.invalid/problems/cap", "title": "Too many event streams",
-                           "status": 429, "detail": f"{user.name} has {open_now} open event streams; the cap is "
-                           f"{config.user_max_streams} (close one, or poll `GET {API_PREFIX}/campaigns/{{id}}?wait=`)"}
-                          ).encode()
+        user = fast_user(authorization)
+        return None if user is None else streams.refusal_body(user.name, CAMPAIGN_POLL)
 
     app.add_middleware(_PollFastPath, lookup=poll_lookup, stream_refusal=stream_refusal,
                        retry_after=config.retry_after)

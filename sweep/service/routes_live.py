@@ -14,23 +14,24 @@ The dashboard's list follows this stream instead of polling ``GET /v1/campaigns`
   when they change; ``error`` (the token was revoked or expired: the stream ends).
 
 Without ``Accept: text/event-stream`` the route answers the ids, the queue's counts and the cursor as one
-JSON object (:class:`ListSnapshot`). The token is checked again every second, the stream is closed after
-``stream_max_seconds`` (the client reconnects with ``Last-Event-ID`` and misses nothing), and it counts
-against the same ``user_max_streams`` cap as the campaign streams. Changes are noticed from the dispatcher's
-change notices (every write of the service notifies), at least once a second; an admin sees every campaign,
-as in ``GET /v1/campaigns``.
+JSON object (:class:`ListSnapshot`). As for every stream (:class:`sweep.service.streams.EventStreams`), the
+token is checked again every second, the stream is closed after ``stream_max_seconds`` (the client reconnects
+with ``Last-Event-ID`` and misses nothing), and it counts against the same ``user_max_streams`` cap as the
+campaign streams. Changes are noticed from the dispatcher's change notices (every write of the service
+notifies), at least once a second; an admin sees every campaign, as in ``GET /v1/campaigns``.
 """
 
 
+import functools
 import json
 import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import FastAPI, Header, Request
-from fastapi.responses import StreamingResponse
 from pydantic import BaseModel
-from starlette.background import BackgroundTask
+
+from sweep.service.streams import EventStreams
 
 __all__ = ["install", "SLACK_SECONDS", "cursor_of", "QueueCounts", "ListSnapshot"]
 
@@ -60,10 +61,10 @@ def cursor_of(last_event_id: str | None) -> int:
     return 0
 
 
-def install(app: FastAPI, prefix: str, *, user_dep, current_user: Callable, db: Callable, dispatcher: Callable,
-            config, streams, campaign_json: Callable[[dict[str, Any]], bytes], problem,
-            stream_max_seconds: float, recheck_seconds: float = 1.0, responses=lambda *codes: {}) -> None:
-    """Mount ``GET {prefix}/events`` (``streams``: the per-user Counter of open streams the campaign streams use)."""
+def install(app: FastAPI, prefix: str, *, user_dep, db: Callable, dispatcher: Callable, config,
+            streams: EventStreams, campaign_json: Callable[[dict[str, Any]], bytes], recheck_seconds: float = 1.0,
+            responses=lambda *codes: {}) -> None:
+    """Mount ``GET {prefix}/events`` (``streams``: the service's event streams, shared with the campaign streams)."""
 
     def visible_sql(user) -> tuple[str, tuple]:
         return ("", ()) if user.admin else (" WHERE owner = ?", (user.name,))
@@ -75,16 +76,7 @@ def install(app: FastAPI, prefix: str, *, user_dep, current_user: Callable, db: 
         return {"running": n.get("running", 0) + n.get("cancelling", 0), "queued": n.get("queued", 0),
                 "max_running": config.max_running, "scheduler_connected": bool(dispatcher().connected)}
 
-    async def stream(user, request: Request, cursor: int, release):
-        try:
-            async for chunk in _list_events(user, request, cursor):
-                yield chunk
-        finally:
-            release()
-
-    async def _list_events(user, request: Request, cursor: int):
-        yield "retry: 2000\n\n"
-        closes = time.monotonic() + stream_max_seconds
+    async def list_events(user, request: Request, cursor: int, closes: float):
         where, params = visible_sql(user)
         sent: dict[str, tuple] = {}
         newest = cursor
@@ -92,13 +84,7 @@ def install(app: FastAPI, prefix: str, *, user_dep, current_user: Callable, db: 
         last_queue = None
         quiet_since = time.monotonic()
         while True:
-            try:
-                current_user(request)
-            except problem:
-                yield "event: error\ndata: {\"status\": 401, \"detail\": \"the token was revoked or expired\"}\n\n"
-                return
-            if time.monotonic() > closes:
-                return
+            yield None  # where the stream ends if its token is no longer valid or its time is up
             now_ids = {r["id"] for r in db().query(f"SELECT id FROM campaigns{where}", params)}
             if ids is None:
                 yield f"event: ids\ndata: {json.dumps(sorted(now_ids))}\n\n"
@@ -154,23 +140,6 @@ def install(app: FastAPI, prefix: str, *, user_dep, current_user: Callable, db: 
             rows = db().query(f"SELECT id, updated FROM campaigns{where}", params)
             return ListSnapshot(ids=sorted(r["id"] for r in rows), queue=QueueCounts(**queue_counts()),
                                 cursor=str(max((int(r["updated"] * 1e6) for r in rows), default=0)))
-        open_now = streams[user.name]
-        if open_now >= config.user_max_streams:
-            raise problem(429, "Too many event streams", f"{user.name} has {open_now} open event streams; the cap is "
-                          f"{config.user_max_streams} (close one, or poll `GET {prefix}/campaigns`)", kind="cap",
-                          headers={"Retry-After": str(config.retry_after)})
-        streams[user.name] += 1
-        released = False
-
-        def release() -> None:  # once, from the stream's end or the response's (whichever runs)
-            nonlocal released
-            if not released:
-                released = True
-                streams[user.name] -= 1
-                if streams[user.name] <= 0:
-                    del streams[user.name]
-
-        return StreamingResponse(stream(user, request, cursor_of(last_event_id), release),
-                                 media_type="text/event-stream",
-                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-                                 background=BackgroundTask(release))
+        return streams.response(user.name, request, functools.partial(list_events, user, request,
+                                                                      cursor_of(last_event_id)),
+                                poll=f"GET {prefix}/campaigns")
