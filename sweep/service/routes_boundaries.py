@@ -3,8 +3,9 @@ service's own engine, ``GET`` returns the curves.
 
 The tracing is that of ``sweep boundaries`` (docs/boundaries.md): one :class:`sweep.plan.PanelUnit` per
 complete (branch, Gamma, h) panel, the task :func:`sweep.runner.run_boundary_unit` submitted to the service's
-asynchronous dask client (the one its campaigns run on) under the store lock, with the deterministic panel
-keys and per-panel commits, then :func:`sweep.boundaries.combine` into the ``boundaries`` group. A panel
+asynchronous dask client (the one its campaigns run on) through :func:`sweep.runner.adrive_group` under the
+store lock, with the deterministic panel keys and per-panel commits, then :func:`sweep.boundaries.combine` into
+the ``boundaries`` group; the job's lifecycle is :func:`sweep.service.jobs.atlas_job`'s. A panel
 already traced with the same options is not traced again (a tracing interrupted by a restart resumes; one
 whose panels were cancelled because the scheduler was lost is started again once it is back).
 While it runs, the dispatcher starts no campaign of the same spec (they would write the same store), and
@@ -29,10 +30,11 @@ from typing import Any
 import numpy as np
 from fastapi import FastAPI
 
+from sweep.service.jobs import atlas_job
+
 __all__ = ["install", "panel_curves", "boundaries_json", "trace_atlas"]
 
 log = logging.getLogger("sweep.service")
-RETRIES = 5  # tracings started again after the scheduler was lost under them (the traced panels are kept)
 
 
 def _r(x: float) -> float | None:
@@ -97,7 +99,7 @@ async def trace_atlas(store: Path, client, *, finite_size: bool = False, refine:
     from sweep import boundaries as bnd
     from sweep import store as st_store
     from sweep.plan import make_plan, panel_key, panel_units, traceable_panels
-    from sweep.runner import run_boundary_unit
+    from sweep.runner import adrive_group, run_boundary_unit
     from sweep.storage import location
 
     options = bnd.options_doc(finite_size=finite_size, refine=refine)
@@ -114,35 +116,15 @@ async def trace_atlas(store: Path, client, *, finite_size: bool = False, refine:
         pending = [p for p in ready if p.name not in done]
         out = {"panels": len(panels), "ready": len(ready), "already": len(ready) - len(pending), "traced": 0,
                "failed": 0, "cancelled": 0}
-        futures = [client.submit(run_boundary_unit, loc.for_workers(), p, options, lock.run_id,
-                                 key=f"{panel_key(plan, p, ohash)}-{lock.run_id[:8]}", pure=False,
-                                 priority=len(pending) - i) for i, p in enumerate(pending)]
+        async def on_result(panel, summary, exc) -> None:
+            if exc is not None:  # the panel stays untraced
+                log.warning("boundaries of %s: panel %s failed: %s", store.name[:12], panel.name, exc)
+            if on_panel is not None:
+                await on_panel(panel, summary, exc)
 
-        async def one(fut, panel):
-            try:
-                return panel, await fut, None
-            except Exception as exc:  # the panel stays untraced
-                return panel, None, exc
-
-        try:
-            for next_done in asyncio.as_completed([one(f, p) for f, p in zip(futures, pending)]):
-                panel, summary, exc = await next_done
-                if exc is None:
-                    out["traced"] += 1
-                elif isinstance(exc, asyncio.CancelledError) or "cancelled" in str(exc).lower():
-                    out["cancelled"] += 1  # the client lost the scheduler: not the panel's fault, traced again
-                    continue
-                else:
-                    out["failed"] += 1
-                    log.warning("boundaries of %s: panel %s failed: %s", store.name[:12], panel.name, exc)
-                if on_panel is not None:
-                    await on_panel(panel, summary, exc)
-        finally:
-            with contextlib.suppress(Exception):
-                await client.cancel([f for f in futures if not f.done()])
-            for f in futures:
-                with contextlib.suppress(Exception):
-                    f.release()
+        counts = await adrive_group(client, loc.for_workers(), lock.run_id, run_boundary_unit, pending, options,
+                                    lambda p: panel_key(plan, p, ohash), on_result)
+        out.update(traced=counts["done"], failed=counts["failed"], cancelled=counts["cancelled"])
 
         def combine() -> dict[str, int]:
             traced = st_store.boundary_panels_done(store, ohash)
@@ -182,50 +164,27 @@ def install(app: FastAPI, prefix: str, *, user_dep, visible, db, dispatcher, pro
                                                                              if k != "state"}}
 
     async def run(cid: str, row: dict[str, Any]) -> None:
-        h, store = row["spec_hash"], Path(row["store"])
-        d = dispatcher()
+        store = Path(row["store"])
 
-        def event(data: dict[str, Any]) -> None:
-            if db().campaign(cid) is not None:
-                db().update(cid, ("boundaries", data))
-                d.notify()
+        async def run_once(client, event) -> dict[str, Any]:
+            async def on_panel(panel, summary, exc) -> None:
+                data = {"state": "tracing", "panel": panel.name, "branch": panel.branch, "gamma": panel.gamma,
+                        "h": panel.h}
+                data.update({"curves": summary["curves"], "points": summary["points"]} if exc is None else
+                            {"failed": True})
+                await event(data)
 
-        async def on_panel(panel, summary, exc) -> None:
-            data = {"state": "tracing", "panel": panel.name, "branch": panel.branch, "gamma": panel.gamma,
-                    "h": panel.h}
-            data.update({"curves": summary["curves"], "points": summary["points"]} if exc is None else
-                        {"failed": True})
-            await asyncio.to_thread(event, data)
+            return await trace_atlas(store, client, on_panel=on_panel)
 
-        try:
-            await asyncio.to_thread(event, {"state": "tracing"})
-            for attempt in range(RETRIES + 1):
-                while not d.connected:  # a lost scheduler: wait for the dispatcher's reconnection
-                    if d.closing:
-                        raise RuntimeError("the service stopped while tracing")
-                    await asyncio.sleep(1.0)
-                out = await trace_atlas(store, d.client, on_panel=on_panel)
-                if not out["cancelled"]:
-                    break
-                log.warning("boundaries of campaign %s: %d panel(s) cancelled (the scheduler was lost); tracing "
-                            "again (%d of %d)", cid, out["cancelled"], attempt + 1, RETRIES)
+        def summarize(out: dict[str, Any]) -> dict[str, Any]:
             result = {"state": "traced" if not (out["failed"] or out["cancelled"]) else "failed", **out}
             if out["failed"] or out["cancelled"]:
                 result["message"] = (f"{out['failed'] + out['cancelled']} panel(s) failed; they stay untraced "
                                      f"(trace again)")
-        except Exception as exc:
-            from sweep.service.guard import public_message
+            return result
 
-            log.error("boundaries of campaign %s failed: %s: %s", cid, type(exc).__name__, exc)
-            cfg = d.config
-            result = {"state": "failed", "message": public_message(f"{type(exc).__name__}: {exc}", cfg.atlas_dir,
-                                                                    cfg.state_dir)[:300]}
-        finally:
-            d.tracing.discard(h)
-            d.wake()
-        last[h] = result
-        with contextlib.suppress(Exception):
-            await asyncio.to_thread(event, result)
+        await atlas_job("boundaries", run_once, summarize, cid=cid, spec_hash=row["spec_hash"], db=db,
+                        dispatcher=dispatcher, active="tracing", units="panel", last=last)
 
     @app.post(f"{prefix}/campaigns/{{cid}}/boundaries", status_code=202, tags=["boundaries"],
               summary="trace the stability and existence boundaries of a finished campaign's atlas (as "
