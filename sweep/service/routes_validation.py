@@ -5,11 +5,12 @@ The validation is that of ``sweep validate`` (docs/validation.md): the sample of
 sample_points`, one :class:`sweep.plan.ValidationUnit` per (sample point, eps), the task
 :func:`sweep.runner.run_validation_unit` submitted to the service's asynchronous dask client (the one its
 campaigns run on) through :func:`sweep.runner.adrive_group` under the store lock, with the deterministic unit keys
-and a commit per unit (its ``chain_verdict`` chunk, written last), into the atlas's ``validation`` group. A
-validation interrupted by a restart or a lost scheduler is continued by the next request with the same options
-(the committed units are kept). While it runs, the dispatcher starts no campaign of the same spec (they would
-write the same store), and the campaign's event log gets ``validation`` events (``state`` = ``validating``,
-one per unit with its chain verdict, then ``validated`` or ``failed`` with the counts).
+and a commit per unit (its ``chain_verdict`` chunk, written last), into the atlas's ``validation`` group (the
+job's lifecycle is :func:`sweep.service.jobs.atlas_job`'s). A validation interrupted by a restart or a lost
+scheduler is continued by the next request with the same options (the committed units are kept). While it
+runs, the dispatcher starts no campaign of the same spec (they would write the same store), and the campaign's
+event log gets ``validation`` events (``state`` = ``validating``, one per unit with its chain verdict, then
+``validated`` or ``failed`` with the counts).
 
 The group belongs to the atlas, which the service shares between the campaigns of one spec: every campaign of
 that spec sees the same validation, and a request with other options is refused (409) unless it asks to
@@ -28,10 +29,11 @@ import numpy as np
 from fastapi import FastAPI
 from pydantic import BaseModel, ConfigDict, Field
 
+from sweep.service.jobs import atlas_job
+
 __all__ = ["install", "ValidationRequest", "ValidationState", "validate_atlas", "validation_json", "LIMITS"]
 
 log = logging.getLogger("sweep.service")
-RETRIES = 5  # validations started again after the scheduler was lost under them (the committed units are kept)
 # the service's bounds on one validation (the CLI has none): units = size x len(eps), each two chains to T
 LIMITS = {"size": 1000, "eps": 4, "T": 1000.0, "series": 2001}
 
@@ -154,50 +156,26 @@ def install(app: FastAPI, prefix: str, *, user_dep, visible, db, dispatcher, pro
                 **{k: v for k, v in last.get(h, {}).items() if k != "state"}}
 
     async def run(cid: str, row: dict[str, Any], checked: dict[str, Any], replace: bool) -> None:
-        h, store = row["spec_hash"], Path(row["store"])
-        d = dispatcher()
+        store = Path(row["store"])
 
-        def event(data: dict[str, Any]) -> None:
-            if db().campaign(cid) is not None:
-                db().update(cid, ("validation", data))
-                d.notify()
+        async def run_once(client, event) -> dict[str, Any]:
+            async def on_unit(unit, value, exc) -> None:
+                data = {"state": "validating", "unit": unit.name, "branch": unit.branch, "omega": unit.omega,
+                        "c1": unit.c1, "eps": unit.eps}
+                data.update({"chain_verdict": value["chain_verdict"]} if exc is None else {"failed": True})
+                await event(data)
 
-        async def on_unit(unit, value, exc) -> None:
-            data = {"state": "validating", "unit": unit.name, "branch": unit.branch, "omega": unit.omega,
-                    "c1": unit.c1, "eps": unit.eps}
-            data.update({"chain_verdict": value["chain_verdict"]} if exc is None else {"failed": True})
-            await asyncio.to_thread(event, data)
+            return await validate_atlas(store, client, checked, replace=replace, on_unit=on_unit)
 
-        try:
-            await asyncio.to_thread(event, {"state": "validating"})
-            for attempt in range(RETRIES + 1):
-                while not d.connected:  # a lost scheduler: wait for the dispatcher's reconnection
-                    if d.closing:
-                        raise RuntimeError("the service stopped while validating")
-                    await asyncio.sleep(1.0)
-                out = await validate_atlas(store, d.client, checked, replace=replace, on_unit=on_unit)
-                if not out["cancelled"]:
-                    break
-                log.warning("validation of campaign %s: %d unit(s) cancelled (the scheduler was lost); running "
-                            "them again (%d of %d)", cid, out["cancelled"], attempt + 1, RETRIES)
-            bad = out["failed"] + out["cancelled"]
+        def summarize(out: dict[str, Any]) -> dict[str, Any]:
             result = {"state": "validated" if not out["cancelled"] else "failed", **out}
-            if bad:
+            if out["failed"] + out["cancelled"]:
                 result["message"] = (f"{out['failed']} unit(s) failed (committed as failed: POST again with the same "
                                      f"options does not rerun them), {out['cancelled']} cancelled (POST again)")
-        except Exception as exc:
-            from sweep.service.guard import public_message
+            return result
 
-            log.error("validation of campaign %s failed: %s: %s", cid, type(exc).__name__, exc)
-            cfg = d.config
-            result = {"state": "failed", "message": public_message(f"{type(exc).__name__}: {exc}", cfg.atlas_dir,
-                                                                    cfg.state_dir)[:300]}
-        finally:
-            d.tracing.discard(h)
-            d.wake()
-        last[h] = result
-        with contextlib.suppress(Exception):
-            await asyncio.to_thread(event, result)
+        await atlas_job("validation", run_once, summarize, cid=cid, spec_hash=row["spec_hash"], db=db,
+                        dispatcher=dispatcher, active="validating", units="unit", last=last)
 
     @app.post(f"{prefix}/campaigns/{{cid}}/validation", status_code=202, tags=["validation"],
               response_model=ValidationState,
