@@ -44,29 +44,22 @@ def gated_spec() -> dict:
     return spec
 
 
+def children_with(service_pid: int, marker: str) -> list[psutil.Process]:
+    """The service's children with ``marker`` in their command line."""
+    out = []
+    for p in psutil.Process(service_pid).children():
+        try:
+            if any(marker in arg for arg in p.cmdline()):
+                out.append(p)
+        except psutil.Error:
+            pass
+    return out
+
+
 def summary_processes(service_pid: int) -> list[psutil.Process]:
-    """The service's children started by multiprocessing's spawn (the summary process: the cluster's
-    processes are started otherwise, as ``python -c ... distributed.cli...``)."""
-    out = []
-    for p in psutil.Process(service_pid).children():
-        try:
-            if any("spawn_main" in arg for arg in p.cmdline()):
-                out.append(p)
-        except psutil.Error:
-            pass
-    return out
-
-
-def multiprocessing_children(service_pid: int) -> list[psutil.Process]:
-    """Every child of the service started by multiprocessing (the summary process and its resource tracker)."""
-    out = []
-    for p in psutil.Process(service_pid).children():
-        try:
-            if any("multiprocessing" in arg for arg in p.cmdline()):
-                out.append(p)
-        except psutil.Error:
-            pass
-    return out
+    """The children started by multiprocessing's spawn: the summary process (the cluster's processes are
+    started otherwise, as ``python -c ... distributed.cli...``)."""
+    return children_with(service_pid, "spawn_main")
 
 
 def alive(p: psutil.Process) -> bool:
@@ -146,7 +139,7 @@ def test_a_killed_summary_process_is_replaced_and_nothing_else_is_touched(tmp_pa
         assert sum(row["computed"] for row in after) == sum(row["points"] for row in after) == 48
 
         # the service stops (SIGTERM to it alone, not to its session): its summary process goes with it
-        mp = multiprocessing_children(svc.proc.pid)
+        mp = children_with(svc.proc.pid, "multiprocessing")  # with its resource tracker
         assert new in mp
         os.kill(svc.proc.pid, signal.SIGTERM)
         svc.proc.wait(120)
