@@ -321,7 +321,8 @@ def fig5(outdir: Path, stores: dict, tol: float) -> FigureRecord:
                         "existence region 0 < ν_s < |c2 − c1|; grey: no state (light: below onset). Dots: a "
                         "finite-size instability (the verdict: its growth rate falls toward zero on the larger "
                         "lattices, PHYSICS.md §5); crosses: unresolved (the lattices tried do not settle it); "
-                        "slashes: delocalized states; squares: a boundary meets the band edge. " + "; ".join(fractions) + ".",
+                        "slashes: delocalized states; squares: a boundary meets the band edge. "
+                        + "; ".join(fractions) + ".",
                         _save(fig, outdir, "fig5_heatmaps"),
                         {"omega": _axis_text(cons.omega.values), "c1": _axis_text(cons.c1.values),
                          "cells": cells, "verdict lattices (cells)": verdict_cells, "stability tolerance": tol,
