@@ -174,3 +174,42 @@ def test_narrow_gap_line_at_200_cells_equals_dense():
     else:
         ref = np.linalg.eigvals(ss.bands_to_dense(bands))
         assert abs(_max_re(sigma, 0.04)[0] - _max_re(ref, 0.04)[0]) <= 1e-9
+
+
+def test_hopeless_streak_pattern():
+    """After HOPELESS_STREAK hopeless points in a row, only every HOPELESS_RETRY-th point of the run is attempted;
+    any other outcome ends the run."""
+    s = tri.HopelessStreak()
+    pattern = []
+    for _ in range(2 + 3 * tri.HOPELESS_RETRY):
+        go = s.attempt()
+        pattern.append(go)
+        s.record({"reason": "hopeless"} if go else None)
+    n0, r = tri.HOPELESS_STREAK, tri.HOPELESS_RETRY
+    expected = [k < n0 or (k - n0) % r == r - 1 for k in range(len(pattern))]
+    assert pattern == expected and pattern.count(False) > pattern.count(True)
+    s.record({"rounds": 1})  # a certified point
+    assert s.streak == 0 and s.attempt()
+
+
+def test_skipped_points_are_the_dense_ones(monkeypatch):
+    """A line whose every point is hopeless: the skipped points are computed by the dense path, so the line equals
+    the dense line exactly, and the attempts are the ones of the streak pattern."""
+    omega = np.linspace(0.05, 0.4, 12)
+    dense = solve_line(omega, 0.6, 0.05, 0.04, -1, cells=20, with_mode=False).arrays
+    calls = []
+
+    def hopeless(*args, **kw):
+        calls.append(1)
+        return None, {"reason": "hopeless", "candidates": 1}
+
+    monkeypatch.setattr(tri, "certified_sigma", hopeless)
+    before = dict(tri.STATS)
+    fast = solve_line(omega, 0.6, 0.05, 0.04, -1, cells=20, with_mode=False, spectrum="tridiagonal").arrays
+    ok = dense["status"] == st.OK
+    assert ok.sum() == omega.size
+    np.testing.assert_array_equal(fast["max_re_lambda"], dense["max_re_lambda"])
+    n0, r = tri.HOPELESS_STREAK, tri.HOPELESS_RETRY
+    assert len(calls) == sum(k < n0 or (k - n0) % r == r - 1 for k in range(omega.size))
+    assert tri.STATS["skipped"] - before["skipped"] == omega.size - len(calls)
+    assert tri.STATS["fallback"] - before["fallback"] == omega.size

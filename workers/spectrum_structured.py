@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from workers.spectrum_tridiagonal import _renorm, det_band
+from workers.spectrum_tridiagonal import HopelessStreak, _renorm, det_band
 
 __all__ = ["ba_bands", "bands_to_dense", "Tracker", "structured_sigma", "STATS", "RTOL", "MAX_SWEEPS"]
 
@@ -167,6 +167,7 @@ class Tracker:
 
     def __init__(self):
         self.history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (nu, real roots, upper-half roots)
+        self.hopeless = HopelessStreak()  # the tridiagonal path's run of hopeless points on this line
 
     def guess(self, nu: float) -> tuple[np.ndarray, np.ndarray] | None:
         if len(self.history) < 2:

@@ -44,8 +44,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["certified_sigma", "tridiagonal_sigma", "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND", "STATS",
-           "FAIL_REASONS"]
+__all__ = ["certified_sigma", "tridiagonal_sigma", "HopelessStreak", "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND",
+           "STATS", "FAIL_REASONS"]
 
 MAX_GROWTH = 1e6  # largest accepted element growth of the LDL^T factorization
 # largest accepted condition number of one hyperbolic rotation: only a breakdown guard, the certificate checks the rest
@@ -61,13 +61,19 @@ MAX_POLISH = 10  # rounds of Weierstrass steps on the roots that matter
 MAX_POLISHED = 64  # more roots to polish than this in one round: one full Jacobi step instead
 MAX_CANDIDATES = 4  # factorizations tried (A or B, from either end, by increasing growth) before the dense fallback
 HOPELESS = 0.25  # more than this fraction of the roots open after the first disks: try the next candidate at once
+# Along one omega line the hopeless points come in one run at the high-nu end (the narrow-gap lines, c1 >= 0.8 at
+# 200 cells): after HOPELESS_STREAK hopeless points in a row the O(M^2) attempt is skipped (the point goes straight
+# to the dense path), except at every HOPELESS_RETRY-th point of the streak, so a line that becomes certifiable again
+# is picked up. Only the cost changes: a skipped point is computed by the reference path.
+HOPELESS_STREAK = 2
+HOPELESS_RETRY = 4
 
 # return codes of the kernel
 OK, FAIL_GROWTH, FAIL_HYPERBOLIC, FAIL_QL, FAIL_PAIRING, FAIL_TRACE = 0, 1, 2, 3, 4, 5
 FAIL_REASONS = {FAIL_GROWTH: "growth", FAIL_HYPERBOLIC: "hyperbolic", FAIL_QL: "ql", FAIL_PAIRING: "pairing",
                 FAIL_TRACE: "trace"}
 STATS = {"points": 0, "fallback": 0, "growth": 0, "hyperbolic": 0, "ql": 0, "pairing": 0, "trace": 0,
-         "radius": 0, "hopeless": 0}
+         "radius": 0, "hopeless": 0, "skipped": 0}
 
 # the O(M) determinant of workers.spectrum_structured, at module level here so that numba's disk cache
 # holds it (closures are compiled again in every process)
@@ -815,6 +821,28 @@ def _retype(re: np.ndarray, cx: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray
     d = np.maximum(np.abs(z.imag), 1e-300)
     extra = np.concatenate([z.real - d, z.real + d])
     return np.concatenate([re, extra]), np.delete(cx, idx)
+
+
+class HopelessStreak:
+    """The run of consecutive hopeless points on one omega line (in the order the line is computed).
+
+    :meth:`attempt` says whether the next point should try the O(M^2) path at all (see ``HOPELESS_STREAK``);
+    :meth:`record` takes the outcome of a point (``None`` for a skipped one, which continues the streak).
+    """
+
+    def __init__(self):
+        self.streak = 0
+
+    def attempt(self) -> bool:
+        if self.streak < HOPELESS_STREAK:
+            return True
+        return (self.streak - HOPELESS_STREAK) % HOPELESS_RETRY == HOPELESS_RETRY - 1
+
+    def record(self, info: dict | None) -> None:
+        if info is None or info.get("reason") == "hopeless":
+            self.streak += 1
+        else:
+            self.streak = 0
 
 
 def _fail(info: dict) -> None:

@@ -119,7 +119,8 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     ``method`` picks how sigma in eig(B A) is computed (:data:`SPECTRUM_METHODS`): ``"dense"`` is LAPACK's
     eigenvalues of the M x M matrix (the reference); ``"tridiagonal"`` the O(M^2) structure-preserving
     reduction of :mod:`workers.spectrum_tridiagonal` with max Re lambda certified to 1e-10 against B A itself
-    (dense where it cannot certify); ``"structured"`` is the certified simultaneous iteration
+    (dense where it cannot certify; with a ``tracker``, dense at once deep in a run of hopeless points of the line,
+    ``workers.spectrum_tridiagonal.HopelessStreak``); ``"structured"`` is the certified simultaneous iteration
     of :mod:`workers.spectrum_structured`, warm-started from ``tracker`` (the previous points of the same
     omega line), dense where it cannot certify. Both return all 2M eigenvalues. The leading eigenmode comes
     from inverse iteration with a banded LU of B A (O(M)), whatever the method.
@@ -133,9 +134,18 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     if method == "dense":
         sigma = np.linalg.eigvals(bands_to_dense(bands))
     elif method == "tridiagonal":
-        sigma, info = _tri.certified_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0)
+        streak = tracker.hopeless if tracker is not None else None
+        if streak is None or streak.attempt():
+            sigma, info = _tri.certified_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0)
+            if sigma is None:
+                _tri._fail(info)
+        else:  # deep in a run of hopeless points of this line: the reference path at once
+            sigma, info = None, None
+            for key in ("points", "fallback", "skipped"):
+                _tri.STATS[key] += 1
+        if streak is not None:
+            streak.record(info)
         if sigma is None:
-            _tri._fail(info)
             sigma = np.linalg.eigvals(bands_to_dense(bands))
     else:
         sigma, _ = structured_sigma(bands, nu, tracker)
