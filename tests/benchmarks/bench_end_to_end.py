@@ -16,6 +16,12 @@ the 2M x 2M linearization. It is timed in this process on ``--baseline-points`` 
 (c1 = 0.6, branch -1) and scaled to the grid's points with ideal 2-core parallelism (points x time per
 point / 2): a lower bound on its cost. Prints points/s and the ratios, measured in one run; the load
 average comes with them (the machine may be shared).
+
+On a shared machine the wall-clock ratios depend on the load (two worker processes lose more to other users than
+the one-process baseline), so the script also prints the **core-seconds** of each ``sweep run`` (user + system
+CPU time of the CLI process and every process it waited for: the scheduler, the nannies, the workers; start-up
+included) against the baseline's CPU time per point times the points: the ratio a quiet machine with ideal
+2-core parallelism would show, start-up included.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -50,20 +57,26 @@ def spec(store: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) ->
     }
 
 
-def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> tuple[float, int]:
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> tuple[float, int, float]:
     path = work / f"e2e-{cells}-{spectrum}.json"
     path.write_text(json.dumps(spec(work / f"e2e-{cells}-{spectrum}.zarr", cells, omega_num, c1_num, spectrum)))
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                PYTHONWARNINGS="ignore")
+    cpu0 = _children_cpu()
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "sweep.cli", "run", str(path), "--workers", "2", "--no-progress",
                     "--dashboard", "none"], check=True, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    return wall, 2 * omega_num * c1_num
+    return wall, 2 * omega_num * c1_num, _children_cpu() - cpu0
 
 
-def baseline_per_point(cells: int, points: int) -> float:
-    """Seconds per point of the paper-style method (fsolve + dense 2M x 2M eig), one line, warm-started."""
+def baseline_per_point(cells: int, points: int) -> tuple[float, float]:
+    """Wall and CPU seconds per point of the paper-style method (fsolve + dense 2M x 2M eig), one line, warm-started."""
     from scipy.optimize import fsolve
 
     from workers import closed_forms as cf
@@ -76,11 +89,11 @@ def baseline_per_point(cells: int, points: int) -> float:
     start = solve_point(float(omega[0]), c1, H, GAMMA, branch, cells=cells).psi
     x = np.ravel(np.column_stack([start.real, start.imag]))
     warnings.simplefilter("ignore", RuntimeWarning)  # fsolve's "not making good progress" near the band edge
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for w in omega:
         x = fsolve(general_residual, x, args=(lat, float(w), GAMMA, H), xtol=1e-12)
         np.linalg.eigvals(linearization_dense(x, lat, float(w), GAMMA, H))
-    return (time.perf_counter() - t0) / points
+    return (time.perf_counter() - t0) / points, (time.process_time() - c0) / points
 
 
 def main() -> int:
@@ -96,19 +109,25 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     for k, cells in enumerate(args.cells):
         omega_num, c1_num, bpoints = args.omega_num[k], args.c1_num[k], args.baseline_points[k]
-        base = baseline_per_point(cells, bpoints)
-        rates = {}
+        base, base_cpu = baseline_per_point(cells, bpoints)
+        rates, cpu_ratio = {}, {}
         for spectrum in args.spectra:
-            wall, points = sweep_run(work, cells, omega_num, c1_num, spectrum)
+            wall, points, cpu = sweep_run(work, cells, omega_num, c1_num, spectrum)
             rates[spectrum] = points / wall
+            cpu_ratio[spectrum] = points * base_cpu / cpu
             print(f"cells={cells:4d}: sweep run, spectrum = {spectrum!r}: {points} points in {wall:.1f} s "
-                  f"(start-up included) = {points / wall:.1f} points/s; load {os.getloadavg()[0]:.1f}", flush=True)
+                  f"(start-up included) = {points / wall:.1f} points/s; {cpu:.1f} core-seconds = "
+                  f"{1e3 * cpu / points:.1f} ms/point; load {os.getloadavg()[0]:.1f}", flush=True)
         base_rate = 2.0 / base  # ideal 2-core parallelism
         print(f"cells={cells:4d}: paper-style baseline {1e3 * base:.0f} ms/point ({bpoints} points), "
               f"{base_rate:.2f} points/s on 2 cores (ideal); " +
               ", ".join(f"{s} {r / base_rate:.1f}x the baseline" for s, r in rates.items()) +
               (f"; tridiagonal / dense {rates['tridiagonal'] / rates['dense']:.2f}x"
                if {"tridiagonal", "dense"} <= rates.keys() else ""), flush=True)
+        print(f"cells={cells:4d}: core-seconds: baseline {1e3 * base_cpu:.0f} ms CPU/point; " +
+              ", ".join(f"{s} {r:.1f}x the baseline" for s, r in cpu_ratio.items()) +
+              (f"; tridiagonal / dense {cpu_ratio['tridiagonal'] / cpu_ratio['dense']:.2f}x"
+               if {"tridiagonal", "dense"} <= cpu_ratio.keys() else ""), flush=True)
     print(f"load average at the end: {os.getloadavg()}")
     return 0
 
