@@ -335,7 +335,9 @@ def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
         states = {cid: root.get(f"/campaigns/{cid}").json() for cid in (a1, a2, a3, b1)}
         if all(c["state"] == "succeeded" for c in states.values()):
             break
-        assert time.monotonic() - t0 < 180, {k: v["state"] for k, v in states.items()}
+        # a guard against a hang only, never a measure of speed: under a background load of two busy processes
+        # (the workers run at nice 10) the four campaigns took more than 180 s
+        assert time.monotonic() - t0 < 900, {k: v["state"] for k, v in states.items()}
         time.sleep(0.1)
     started = {cid: c["started"] for cid, c in states.items()}
     assert started[a1] < started[b1] < started[a3] < started[a2]  # bob is not behind alice's queue; priority

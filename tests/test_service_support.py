@@ -126,6 +126,7 @@ class Service:
 
     def client(self, token: str | None = None, **kw) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
+        kw.setdefault("transport", IdempotentRetry())
         return httpx.Client(base_url=self.url + "/v1", headers=headers, timeout=kw.pop("timeout", 30), **kw)
 
     def stop(self) -> None:
@@ -146,6 +147,25 @@ class Service:
         kill_group(self.proc)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.wait(timeout=10)
+
+
+class IdempotentRetry(httpx.HTTPTransport):
+    """A transport that sends a GET or HEAD again, once, when the connection closed under it before any response.
+
+    The service closes a connection that sends no request head within its header timeout (20 s) after the
+    previous response (issue 13: idle sockets are a way down). A test client that was idle about that long
+    (while it restarted a dask scheduler on a loaded machine, say) can send its next request on the
+    connection just as the service closes it: "Server disconnected without sending a response". Sending an
+    idempotent request again on a new connection is what HTTP clients do then (RFC 9110 §9.2.2); a POST, a
+    PATCH or a DELETE is never sent twice."""
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        try:
+            return super().handle_request(request)
+        except httpx.RemoteProtocolError:
+            if request.method not in ("GET", "HEAD"):
+                raise
+            return super().handle_request(request)
 
 
 def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> dict:
