@@ -44,8 +44,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["certified_sigma", "tridiagonal_sigma", "HopelessStreak", "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND",
-           "STATS", "FAIL_REASONS"]
+__all__ = ["certified_sigma", "line_sigma", "tridiagonal_sigma", "HopelessStreak", "LAMBDA_TOL", "MAX_GROWTH",
+           "MAX_HYPERBOLIC_COND", "STATS", "FAIL_REASONS"]
 
 MAX_GROWTH = 1e6  # largest accepted element growth of the LDL^T factorization
 # largest accepted condition number of one hyperbolic rotation: only a breakdown guard, the certificate checks the rest
@@ -843,6 +843,25 @@ class HopelessStreak:
             self.streak += 1
         else:
             self.streak = 0
+
+
+def line_sigma(a_diag, b_diag, kappa, bands, gamma, *, exact_zero: bool, streak: HopelessStreak | None):
+    """:func:`certified_sigma` for a point of an omega line, or None where the caller must use the dense path.
+
+    ``streak`` (the line's :class:`HopelessStreak`, or None for a point alone) skips the attempt deep in a run of
+    hopeless points; a skipped point counts as a point, a fallback and ``skipped`` in :data:`STATS`, a refused one
+    as a fallback with its reason."""
+    if streak is None or streak.attempt():
+        sigma, info = certified_sigma(a_diag, b_diag, kappa, bands, gamma, exact_zero=exact_zero)
+        if sigma is None:
+            _fail(info)
+    else:
+        sigma, info = None, None
+        for key in ("points", "fallback", "skipped"):
+            STATS[key] += 1
+    if streak is not None:
+        streak.record(info)
+    return sigma
 
 
 def _fail(info: dict) -> None:

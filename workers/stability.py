@@ -134,18 +134,9 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     if method == "dense":
         sigma = np.linalg.eigvals(bands_to_dense(bands))
     elif method == "tridiagonal":
-        streak = tracker.hopeless if tracker is not None else None
-        if streak is None or streak.attempt():
-            sigma, info = _tri.certified_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0)
-            if sigma is None:
-                _tri._fail(info)
-        else:  # deep in a run of hopeless points of this line: the reference path at once
-            sigma, info = None, None
-            for key in ("points", "fallback", "skipped"):
-                _tri.STATS[key] += 1
-        if streak is not None:
-            streak.record(info)
-        if sigma is None:
+        sigma = _tri.line_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0,
+                                streak=tracker.hopeless if tracker is not None else None)
+        if sigma is None:  # not certified, or skipped deep in a run of hopeless points: the reference path
             sigma = np.linalg.eigvals(bands_to_dense(bands))
     else:
         sigma, _ = structured_sigma(bands, nu, tracker)
