@@ -90,6 +90,23 @@ def _reference_atlas(spec: dict) -> dict[str, np.ndarray]:
     return out
 
 
+VALIDATION_TIMINGS = ("compute_seconds", "cpu_seconds")  # a unit's wall and CPU time: never the same twice
+
+
+def assert_validation_equal(ds, reference, *, rtol: float = 0.0, coords: bool = False) -> None:
+    """Two ``validation`` groups equal in every variable but :data:`VALIDATION_TIMINGS` (and in every coordinate
+    with ``coords``): floats to ``rtol`` relative with NaN equal to NaN (``rtol = 0``: exactly), others exactly."""
+    assert set(ds.data_vars) == set(reference.data_vars)
+    for name in list(reference.data_vars) + (list(reference.coords) if coords else []):
+        if name in VALIDATION_TIMINGS:
+            continue
+        a, b = ds[name].values, reference[name].values
+        if rtol and a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=rtol, atol=0, equal_nan=True, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
 def assert_atlas_equal(ds, reference: dict[str, np.ndarray]) -> None:
     """Value for value in every variable (NaN equal to NaN)."""
     for name, ref in reference.items():

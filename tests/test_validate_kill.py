@@ -9,18 +9,24 @@ import shutil
 import signal
 import subprocess
 
-import numpy as np
 import pytest
 import xarray as xr
 
-from tests.conftest import advance_until, child_env, kill_tree, run_sweep, sweep_cmd, write_spec
+from tests.conftest import (
+    advance_until,
+    assert_validation_equal,
+    child_env,
+    kill_tree,
+    run_sweep,
+    sweep_cmd,
+    write_spec,
+)
 
 pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
 SPEC = {"lattice": {"cells": 10}, "grid": {"omega": [0.25, 0.3, 0.37], "c1": [0.5, 0.6], "h": [0.05],
                                            "gamma": [0.04], "branch": [1, -1]}}
 ARGS = ["--size", "8", "--seed", "1", "--T", "30", "--eps", "0.02", "--eps", "0.05", "--workers", "2"]
-TIMINGS = ("compute_seconds", "cpu_seconds")
 
 
 def committed(store) -> int:
@@ -57,10 +63,6 @@ def test_sigkill_during_validation_resumes_to_the_same_table(tmp_path):
     va = xr.open_zarr(a, group="validation").load()
     vb = xr.open_zarr(b, group="validation").load()
     assert (va.chain_verdict.values != 0).all()
-    assert set(va.data_vars) == set(vb.data_vars)
-    for name in va.data_vars:
-        if name in TIMINGS:
-            continue
-        np.testing.assert_array_equal(va[name].values, vb[name].values, err_msg=name)
+    assert_validation_equal(va, vb)
     assert va.attrs == vb.attrs
     assert again.stdout.splitlines()[1:] == fresh.stdout.splitlines()[1:]  # the same confusion matrix

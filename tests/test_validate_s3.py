@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from tests.conftest import importorskip_unless_ci, run_sweep
+from tests.conftest import assert_validation_equal, importorskip_unless_ci, run_sweep
 
 pytestmark = [pytest.mark.cluster, pytest.mark.slow]
 
@@ -31,7 +31,6 @@ SPEC = {"lattice": {"cells": 10}, "grid": {"omega": [0.25, 0.3, 0.37], "c1": [0.
                                            "gamma": [0.04], "branch": [1, -1]}}
 # 4 units (both branches in the sample), short chains: T = 4 at eps = 0.05 is t = 3200 on 19 sites
 ARGS = ["--size", "4", "--seed", "1", "--T", "4", "--eps", "0.05", "--series", "21"]
-TIMINGS = ("compute_seconds", "cpu_seconds")
 RTOL = 1e-12
 
 
@@ -49,15 +48,7 @@ def _units_line(stderr: str) -> tuple[int, int]:
 
 
 def _assert_same_group(remote: xr.Dataset, local: xr.Dataset) -> None:
-    assert set(remote.data_vars) == set(local.data_vars)
-    for name in list(local.data_vars) + list(local.coords):
-        if name in TIMINGS:
-            continue
-        a, b = remote[name].values, local[name].values
-        if a.dtype.kind == "f":
-            np.testing.assert_allclose(a, b, rtol=RTOL, atol=0, equal_nan=True, err_msg=name)
-        else:
-            np.testing.assert_array_equal(a, b, err_msg=name)
+    assert_validation_equal(remote, local, rtol=RTOL, coords=True)
     assert remote.attrs == local.attrs
 
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from tests.conftest import assert_validation_equal
 from tests.test_service_support import Service, add_token, events, tiny_spec, wait_for, wait_state
 
 pytestmark = [pytest.mark.cluster, pytest.mark.slow, pytest.mark.timeout(1800)]  # the chain compiles (numba)
 
 OPTIONS = {"size": 4, "seed": 1, "eps": [0.05], "T": 10.0}  # t = 2T / eps^2 = 8000 per chain: cheap
-TIMINGS = ("compute_seconds", "cpu_seconds")
 
 
 @pytest.fixture(scope="module")
@@ -85,15 +85,7 @@ def test_a_validation_through_the_service_equals_run_validation(svc, tmp_path):
     assert result.units_computed == 4
     ref = xr.open_zarr(copy, group="validation").load()
     served = xr.open_zarr(path, group="validation").load()
-    assert set(served.data_vars) == set(ref.data_vars)
-    for name in ref.data_vars:
-        if name in TIMINGS:
-            continue
-        a, b = served[name].values, ref[name].values
-        if a.dtype.kind == "f":
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, equal_nan=True, err_msg=name)
-        else:
-            np.testing.assert_array_equal(a, b, err_msg=name)
+    assert_validation_equal(served, ref, rtol=1e-12)
     assert served.attrs["options_hash"] == ref.attrs["options_hash"]
 
     table = got["table"]
