@@ -9,12 +9,14 @@ boundaries and up to the band edge). Prints the number of points compared, the l
 (real / complex pair), and the fraction the chosen path (``--method``: "tridiagonal", the default, or
 "structured") certified (the rest fell back to dense). A second set of points sits on the finer omega grid
 ``--near`` around the s = -1 stability boundary (c1 = 0.6, (Gamma, h) = (0.04, 0.05), omega ~ 0.3394).
+Exits 1 when a difference is above 1e-9 or a type changed (the agreement docs/spectra.md states).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -69,7 +71,8 @@ def main():
         print("fallbacks per c1: " + ", ".join(f"c1 = {c1}: {f} of {p}" for c1, (p, f) in sorted(per_c1.items())))
     print(f"{n} points at cells {args.cells}: max |d max Re lambda| {worst:.1e} (target 1e-9), "
           f"{flips} type changes, certified {100 * cert:.1f}% of points (the rest computed densely)")
+    return 0 if worst <= 1e-9 and flips == 0 else 1  # the agreement docs/spectra.md states, or a failure
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
