@@ -29,22 +29,27 @@ from tests.test_service_support import (
     wait_state,
     wait_units,
 )
+from tests.unit_gate import UnitGate
 
 pytestmark = pytest.mark.cluster
 
 CANCEL_TIMEOUT = 30
+HELD_CANCEL = 0.0613  # the drive amplitudes of the campaigns the unit gate holds (no other test uses them)
+HELD_A1 = 0.0711
 
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
     state = tmp_path_factory.mktemp("service-state")
     tokens = {u: add_token(state, u, admin=(u == "root")) for u in ("alice", "bob", "carol", "root")}
+    # holds only the campaigns a test gives an h of its own (HELD_*), and lets every other unit through
+    gate = UnitGate(tmp_path_factory.mktemp("service-gate"), hold=900, selective=True)
     service = Service(state, "--workers", "2", "--max-running", "2", "--user-max-running", "1",
                       "--max-body-bytes", "20000", "--max-points", "5000", "--max-cells", "50",
-                      "--cancel-timeout", str(CANCEL_TIMEOUT), "--access-log")
-    service.tokens = tokens
+                      "--cancel-timeout", str(CANCEL_TIMEOUT), "--access-log", env=gate.env())
+    service.tokens, service.gate = tokens, gate
     try:
-        service.start()
+        service.start(timeout=300)  # a hang guard: the embedded workers (nice 10) start slowly under load
         yield service
     finally:
         service.stop()
@@ -165,19 +170,29 @@ def test_idempotency_key_makes_one_campaign(svc, alice, root):
 
 
 def test_cancel_running_then_resubmit_completes(svc, alice):
-    spec = tiny_spec(cells=9, c1={"start": 0.15, "stop": 0.75, "num": 12},
+    gate = svc.gate
+    spec = tiny_spec(cells=9, h=[HELD_CANCEL], c1={"start": 0.15, "stop": 0.75, "num": 12},
                      omega={"start": -0.1, "stop": 0.6, "num": 20})
-    spec["run"].update(c1_per_unit=1, window=1)  # one unit in flight: a run of a few seconds
+    spec["run"].update(c1_per_unit=1, window=1)  # one unit in flight
+    gate.hold_h(HELD_CANCEL)
     r = alice.post("/campaigns", json=spec)
     assert r.status_code == 201, r.text
     cid = r.json()["id"]
+    # one unit through the gate and committed, the next one held in flight: the campaign cannot finish (on
+    # however fast a machine) before the cancel
+    first = gate.wait(lambda: gate.started_h(HELD_CANCEL), "the first unit to start")
+    assert len(first) == 1, first
+    gate.release(first.pop())
     wait_units(alice, cid, 1)
+    gate.wait(lambda: len(gate.started_h(HELD_CANCEL)) >= 2, "the second unit to start")
     c = alice.post(f"/campaigns/{cid}/cancel")
     assert c.status_code == 202 and c.json()["cancel_requested"]
     # the guard is generous (a loaded machine); that the cancel does not wait for the units in flight is
     # tested on held units (tests/test_service_engine.py), not here by a clock
     camp = wait_state(alice, cid, ("cancelled", "succeeded"), timeout=CANCEL_TIMEOUT + 120)
-    assert camp["state"] == "cancelled", "the campaign finished before the cancel took effect"
+    assert camp["state"] == "cancelled", camp
+    assert camp["progress"]["units_done"] == 1, camp["progress"]
+    gate.release_h(HELD_CANCEL)  # the abandoned unit goes on; it must not commit into the cancelled run
     states = [e["data"]["state"] for e in events(alice, cid) if e["type"] == "state"]
     assert states == ["running", "cancelling", "cancelled"]
     store = alice.get(f"/campaigns/{cid}/atlas").json()["path"]
@@ -313,20 +328,22 @@ def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
         return spec
 
     wait_for(lambda: root.get("/queue").json(), lambda q: not q["running"] and not q["queued"], 120)
-    # the order of events is made, not assumed from dispatcher ticks: a1 (long) running, then b1 running
-    # beside it (bob is not behind alice's queue), then a2 and a3 queued behind alice's cap of one
-    long_a1 = slow(0.071)
-    long_a1["lattice"]["cells"] = 40
-    long_a1["grid"]["omega"] = {"start": -0.1, "stop": 0.6, "num": 40}
-    long_a1["verdict"] = {"factors": []}  # no larger lattices: 40 cells x 4 would be over the service's --max-cells 50
-    a1 = alice.post("/campaigns", json=long_a1).json()["id"]
+    # the order of events is made, not assumed from dispatcher ticks or from a1 being long: a1 running (its
+    # units held by the gate), then b1 running beside it (bob is not behind alice's queue), then a2 and a3
+    # queued behind alice's cap of one; then a1 is let go
+    gate = svc.gate
+    gate.hold_h(HELD_A1)
+    a1 = alice.post("/campaigns", json=slow(HELD_A1)).json()["id"]
     wait_state(alice, a1, "running", timeout=120)
+    gate.wait(lambda: gate.started_h(HELD_A1), "a unit of a1 to be held")
     b1 = bob.post("/campaigns", json=slow(0.074)).json()["id"]
     a2 = alice.post("/campaigns", json=slow(0.072)).json()["id"]
     a3 = alice.post("/campaigns", json=slow(0.073), params={"priority": 5}).json()["id"]
+    wait_state(bob, b1, ("running", "succeeded"), timeout=120)
     q = root.get("/queue").json()
-    assert a1 in [e["id"] for e in q["running"]], "a1 finished before a2 and a3 were queued: make it longer"
-    assert {a2, a3} <= {e["id"] for e in q["queued"]}
+    assert a1 in [e["id"] for e in q["running"]], q
+    assert {a2, a3} <= {e["id"] for e in q["queued"]}, q
+    gate.release_h(HELD_A1)
     t0 = time.monotonic()
     while True:
         q = root.get("/queue").json()

@@ -26,10 +26,11 @@ class EnvService(Service):
 
 
 @contextlib.contextmanager
-def dask_cluster(directory: Path, workers: int = 2) -> Iterator[str]:
+def dask_cluster(directory: Path, workers: int = 2, env: dict[str, str] | None = None) -> Iterator[str]:
     """A `dask scheduler` and ``workers`` single-threaded `dask worker --no-nanny` processes on 127.0.0.1.
 
-    The scheduler binds port 0 and writes the address it got into its scheduler file."""
+    The scheduler binds port 0 and writes the address it got into its scheduler file. ``env``: extra environment
+    of the workers (a unit gate's ``PYTHONPATH``)."""
     directory.mkdir(parents=True, exist_ok=True)
     dask = Path(sys.executable).parent / "dask"
     log = open(directory / "dask.log", "w")
@@ -48,8 +49,9 @@ def dask_cluster(directory: Path, workers: int = 2) -> Iterator[str]:
         raise
     for _ in range(workers):
         procs.append(subprocess.Popen([str(dask), "worker", address, "--no-nanny", "--nthreads", "1", "--host",
-                                       "127.0.0.1", "--no-dashboard", "--memory-limit", "0"], env=child_env(),
-                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=directory))
+                                       "127.0.0.1", "--no-dashboard", "--memory-limit", "0"],
+                                      env=child_env(**(env or {})), stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True, cwd=directory))
     try:
         from distributed import Client
 

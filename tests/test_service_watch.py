@@ -40,6 +40,7 @@ from tests.test_service_support import (
     wait_state,
     wait_units,
 )
+from tests.unit_gate import UnitGate
 
 LINE = re.compile(r"^(?P<id>c_\w+) (?P<done>\d+)/(?P<total>\d+) (?P<state>[a-z]+)"
                   r"(?:, (?P<rate>[\d,.]+) pt/s(?:, ETA [\d:]+)?)?$")
@@ -49,9 +50,11 @@ LINE = re.compile(r"^(?P<id>c_\w+) (?P<done>\d+)/(?P<total>\d+) (?P<state>[a-z]+
 def svc(tmp_path_factory):
     state = tmp_path_factory.mktemp("watch-state")
     token = add_token(state, "alice")
-    with dask_cluster(tmp_path_factory.mktemp("watch-dask"), workers=1) as address:  # one unit in flight at a time
-        service = Service(state, "--scheduler", address, "--max-running", "1", "--cancel-timeout", "60")
-        service.token = token
+    # holds only the campaigns a test gives an h of its own (HELD_*), and lets every other unit through
+    gate = UnitGate(tmp_path_factory.mktemp("watch-gate"), hold=900, selective=True)
+    with dask_cluster(tmp_path_factory.mktemp("watch-dask"), workers=1, env=gate.env()) as address:  # one unit
+        service = Service(state, "--scheduler", address, "--max-running", "1", "--cancel-timeout", "60")  # at a time
+        service.token, service.gate = token, gate
         try:
             service.start(timeout=300)  # slow on a loaded machine
             yield service
@@ -59,10 +62,13 @@ def svc(tmp_path_factory):
             service.stop()
 
 
-def slow_spec(cells: int, n_c1: int) -> dict:
+HELD_LATE, HELD_BLOCKER = 0.0617, 0.0619  # the drive amplitudes of the campaigns the unit gate holds
+
+
+def slow_spec(cells: int, n_c1: int, h: float = 0.05) -> dict:
     """One unit of 10 points per c1 value and branch, one in flight at a time: a run of a few seconds."""
     spec = tiny_spec(cells=cells, c1={"start": 0.15, "stop": 0.75, "num": n_c1},
-                     omega={"start": -0.1, "stop": 0.6, "num": 10})
+                     omega={"start": -0.1, "stop": 0.6, "num": 10}, h=[h])
     spec["run"].update(c1_per_unit=1, window=1)
     return spec
 
@@ -184,10 +190,12 @@ def test_the_line_mode_examples_of_the_docs_are_what_it_prints():
 @pytest.mark.slow  # a service and three campaigns: about 30 s on an idle machine
 def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path):
     env = cli_env(svc.token)
+    gate = svc.gate
+    gate.hold_h(HELD_LATE)
     with svc.client(svc.token) as alice:
         # submit through the CLI with stdout and stderr in one pipe: the id (stdout) comes first
         spec_file = tmp_path / "a.json"
-        spec_file.write_text(json.dumps(slow_spec(cells=9, n_c1=4)))  # 8 units, 80 points
+        spec_file.write_text(json.dumps(slow_spec(cells=9, n_c1=4, h=HELD_LATE)))  # 8 units, 80 points
         r = subprocess.run([sys.executable, "-m", "sweep.cli", "submit", os.fspath(spec_file), "--server", svc.url],
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=120)
         assert r.returncode == 0, r.stdout
@@ -195,16 +203,27 @@ def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path)
         assert len(out) == 2 and out[1].startswith(f"submitted {out[0]} "), out
         cid = out[0]
 
-        # about half of it, then cancelled: a campaign with a history of events from 0 up to half
+        # half of it through the gate one unit at a time, the fifth held, then cancelled: a campaign with a
+        # history of events from 0 up to half, on however fast a machine
+        let_through: set[str] = set()
+        while len(let_through) < 4:
+            new = gate.wait(lambda seen=frozenset(let_through): gate.started_h(HELD_LATE) - seen,
+                            "the next unit to start")
+            for name in new:
+                gate.release(name)
+            let_through |= new
         wait_units(alice, cid, 4, timeout=180)
+        gate.wait(lambda: len(gate.started_h(HELD_LATE)) >= 5, "the fifth unit to start")
         assert alice.post(f"/campaigns/{cid}/cancel").status_code == 202
         camp = wait_state(alice, cid, ("cancelled", "succeeded"), timeout=120)
-        assert camp["state"] == "cancelled", "the campaign finished before the cancel: too fast a spec"
+        assert camp["state"] == "cancelled", camp
         total, half = camp["progress"]["points_total"], camp["progress"]["points_done"]
-        assert 0 < half < total
+        assert (half, total) == (40, 80), camp["progress"]
 
-        # another campaign takes the only running slot; the resubmitted one waits, half done
-        blocker = alice.post("/campaigns", json=slow_spec(cells=11, n_c1=30)).json()["id"]
+        # another campaign (held) takes the only running slot; the resubmitted one waits, half done
+        gate.hold_h(HELD_BLOCKER)
+        gate.release_h(HELD_LATE)  # the abandoned fifth unit goes on (it must not commit) and frees the worker
+        blocker = alice.post("/campaigns", json=slow_spec(cells=11, n_c1=2, h=HELD_BLOCKER)).json()["id"]
         wait_state(alice, blocker, "running")
         assert alice.post(f"/campaigns/{cid}/resubmit").status_code == 202
         wait_state(alice, cid, "queued")
@@ -216,6 +235,7 @@ def test_a_late_watch_starts_at_the_progress_and_never_moves_back(svc, tmp_path)
             assert watch.next(timeout=120) is not None, "the watch ended without a line"
             # the watch has attached: now let the campaign run
             assert alice.post(f"/campaigns/{blocker}/cancel").status_code == 202
+            gate.release_h(HELD_BLOCKER)  # the blocker's abandoned unit goes on (it must not commit)
             got = watch.rest(timeout=300)
         finally:
             watch.kill()

@@ -7,6 +7,11 @@ and commits as usual, and finally writes ``finished-<unit>`` holding ``committed
 its commit. A test thereby knows, from files and not from a clock, which units are in flight, that none can
 finish behind its back, and when their threads have ended (after which no commit of theirs can come).
 
+A **selective** gate (``UnitGate(..., selective=True)``) holds only the units of the drive amplitudes a test
+names (:meth:`hold_h`) and lets every other unit through: it is how a test holds one campaign of a service that
+runs several (unit names repeat across campaigns; a test gives its held campaign an h of its own). Its files
+carry the h: ``started-h<h>-<unit>``, ``release-h<h>-<unit>`` (:meth:`tag` makes the name).
+
 Two ways in: :meth:`UnitGate.install` patches ``sweep.runner.run_unit`` in this process (for in-process
 clusters: the runner looks the task function up when it submits), and :meth:`UnitGate.env` returns the
 ``PYTHONPATH`` that makes every Python process started with it (a ``sweep serve`` and the scheduler and
@@ -68,10 +73,23 @@ sys.meta_path.insert(0, _GateRunUnit())
 class UnitGate:
     """The files of a gate in ``directory``; ``hold``: how long a unit waits for its release at most (s)."""
 
-    def __init__(self, directory: str | os.PathLike, hold: float = 120.0):
+    def __init__(self, directory: str | os.PathLike, hold: float = 120.0, selective: bool = False):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.hold = hold
+        if selective:
+            self._write("selective", "")
+
+    @staticmethod
+    def tag(h: float, name: str | None = None) -> str:
+        """The name a selective gate gives the unit ``name`` of drive amplitude ``h`` (without ``name``: the prefix
+        of all of that h's units)."""
+        return f"h{float(h):.6g}-" + (name or "")
+
+    def _held(self, name: str, h: float, selective: bool) -> bool:
+        if self._exists(f"release-{name}") or self._exists("release-all"):
+            return False
+        return self._exists(f"hold-{self.tag(h)}") if selective else True
 
     # ---- the worker's side
     def wrap(self, run_unit):
@@ -79,10 +97,11 @@ class UnitGate:
 
         @functools.wraps(run_unit)  # same module and name: pickled by reference, the worker's own copy is used
         def gated_run_unit(store, unit, params, run_id):
-            name = unit.name
+            selective = gate._exists("selective")
+            name = gate.tag(unit.h, unit.name) if selective else unit.name
             gate._write(f"started-{name}", "")
             t0 = time.monotonic()
-            while not (gate._exists(f"release-{name}") or gate._exists("release-all")):
+            while gate._held(name, unit.h, selective):
                 if time.monotonic() - t0 > gate.hold:
                     gate._write(f"finished-{name}", "GateTimeout")
                     raise RuntimeError(f"unit {name} was not released within {gate.hold} s")
@@ -117,6 +136,18 @@ class UnitGate:
     def release(self, name: str | None = None) -> None:
         """Let one unit (by name) or every unit, now and later, go on."""
         self._write(f"release-{name}" if name else "release-all", "")
+
+    def hold_h(self, h: float) -> None:
+        """(Selective gate) hold every unit of drive amplitude ``h`` that starts from now on until released."""
+        self._write(f"hold-{self.tag(h)}", "")
+
+    def release_h(self, h: float) -> None:
+        """(Selective gate) let the units of ``h`` go on, those waiting and those to come."""
+        (self.directory / f"hold-{self.tag(h)}").unlink(missing_ok=True)
+
+    def started_h(self, h: float) -> set[str]:
+        """(Selective gate) the tagged names of the units of ``h`` that have started (pass one to :meth:`release`)."""
+        return {n for n in self.started() if n.startswith(self.tag(h))}
 
     def started(self) -> set[str]:
         return self._names("started-")
