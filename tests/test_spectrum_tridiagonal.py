@@ -213,3 +213,104 @@ def test_skipped_points_are_the_dense_ones(monkeypatch):
     assert len(calls) == sum(k < n0 or (k - n0) % r == r - 1 for k in range(omega.size))
     assert tri.STATS["skipped"] - before["skipped"] == omega.size - len(calls)
     assert tri.STATS["fallback"] - before["fallback"] == omega.size
+
+
+def _split(sigma):
+    sigma = np.asarray(sigma, dtype=complex)
+    real = np.abs(sigma.imag) <= 1e-8 * max(1.0, float(np.abs(sigma).max()))
+    up = sigma[~real & (sigma.imag > 0)]
+    return np.sort(sigma.real[real]), up[np.argsort(up.real)]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_wrong_warm_start_is_never_accepted(seed):
+    """Starting roots that are wrong (another matrix's spectrum, the true one with its leading eigenvalue moved into
+    the stable half plane or dropped for two stable reals): warm_sigma certifies the true max Re lambda or
+    refuses; a start with the wrong number of roots is refused at once."""
+    rng = np.random.default_rng(seed)
+    m = 60
+    a, b, kap = rng.normal(size=m), rng.normal(size=m), rng.uniform(0.3, 1.0, m - 1)
+    bands = ss.ba_bands(a, b, kap)
+    ref = np.linalg.eigvals(ss.bands_to_dense(bands))
+    gamma = 0.04
+    mr_ref, cplx_ref = _max_re(ref, gamma)
+    other = np.linalg.eigvals(ss.bands_to_dense(ss.ba_bands(a + 0.3 * rng.normal(size=m), b, kap)))
+    re, cx = _split(ref)
+    lam = -gamma + np.sqrt(gamma * gamma - ref.astype(complex))
+    lead = ref[int(np.argmax(lam.real))]
+    if lead.imag != 0:  # drop the leading pair for two far, stable real roots
+        k = int(np.argmin(np.abs(cx - (lead if lead.imag > 0 else np.conj(lead)))))
+        wrong_lead = (np.sort(np.concatenate([re, [5.0, 6.0]])), np.delete(cx, k))
+    else:  # move the leading real root far into the stable side
+        k = int(np.argmin(np.abs(re - lead.real)))
+        wrong_lead = (np.sort(np.where(np.arange(re.size) == k, 7.0, re)), cx)
+    starts = [_split(other), wrong_lead, (re + 0.05, cx + 0.05j)]
+    for start in starts:
+        sigma, info = tri.warm_sigma(bands, gamma, start)
+        if sigma is not None:
+            mr, cplx = _max_re(sigma, gamma)
+            assert abs(mr - mr_ref) <= 1e-9 and cplx == cplx_ref
+        else:
+            assert info["reason"] in ("radius", "pairing", "count")
+    sigma, info = tri.warm_sigma(bands, gamma, (re[1:], cx))
+    assert sigma is None and info["reason"] == "count"
+
+
+def test_warm_start_from_a_wrong_line_equals_dense(monkeypatch):
+    """line_sigma with WARM_START and a line history taken from another line (wrong starts), every cold attempt
+    hopeless: each point is certified from its warm start or computed densely, and equals LAPACK to 1e-9 with the
+    same leading type; the counters split the points into warm-certified ones and fallbacks."""
+    omega = np.linspace(0.05, 0.4, 10)
+    states = solve_line(omega, 0.6, 0.05, 0.04, -1, cells=20, keep_states=True, with_mode=False).states
+    wrong = solve_line(omega, 0.3, 0.05, 0.04, 1, cells=20, keep_states=True, with_mode=False).states
+    from workers import closed_forms as cf
+
+    def matrices(s, branch):
+        phi = (np.conj(cf.zeta(0.05, 0.04, branch)) * s.psi).real
+        chi = cf.chi(0.05, 0.04)
+        a = phi**2 - (s.nu + 2 * branch * chi)
+        b = 3 * phi**2 - s.nu
+        return a, b, s.lattice.kappa, ss.ba_bands(a, b, s.lattice.kappa)
+
+    monkeypatch.setattr(tri, "certified_sigma", lambda *a, **kw: (None, {"reason": "hopeless", "candidates": 1}))
+    before = dict(tri.STATS)
+    streak = tri.HopelessStreak()
+    n = 0
+    for s, w in zip(states, wrong):
+        if s.psi is None or w.psi is None:
+            continue
+        a, b, kap, bands = matrices(s, -1)
+        ref = np.linalg.eigvals(ss.bands_to_dense(bands))
+        streak.history = streak.history[-1:] + [(w.nu,) + _split(np.linalg.eigvals(ss.bands_to_dense(
+            matrices(w, 1)[3])))]  # the wrong line's spectra as the history
+        if len(streak.history) < 2:
+            continue
+        sigma = tri.line_sigma(a, b, kap, bands, 0.04, exact_zero=False, streak=streak, nu=s.nu, warm=True,
+                               dense=lambda bands=bands: np.linalg.eigvals(ss.bands_to_dense(bands)))
+        mr, cplx = _max_re(sigma, 0.04)
+        mr_ref, cplx_ref = _max_re(ref, 0.04)
+        assert abs(mr - mr_ref) <= 1e-9 and cplx == cplx_ref
+        n += 1
+    assert n >= 6
+    d = {k: tri.STATS[k] - before[k] for k in tri.STATS}
+    assert d["warm"] + d["fallback"] == n  # (the stand-in for certified_sigma does not count its points)
+    assert d["warm_refused"] + d["warm"] <= n
+
+
+@pytest.mark.slow
+def test_warm_start_certifies_narrow_gap_points_at_200_cells(monkeypatch):
+    """c1 = 0.95, 200 cells, s = -1, nu from about 0.2 on: every reduction is hopeless there; with WARM_START some
+    points are certified from the previous points' spectra, and the whole line equals LAPACK to 1e-9 with the same
+    leading type."""
+    omega = np.linspace(0.18, 0.285, 7)
+    dense = solve_line(omega, 0.95, 0.05, 0.04, -1, cells=200, with_mode=False).arrays
+    monkeypatch.setattr(tri, "WARM_START", True)
+    monkeypatch.setattr(tri, "WARM_FAIL_STREAK", 10**6)
+    before = dict(tri.STATS)
+    fast = solve_line(omega, 0.95, 0.05, 0.04, -1, cells=200, with_mode=False, spectrum="tridiagonal").arrays
+    ok = dense["status"] == st.OK
+    assert ok.sum() == omega.size
+    np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)
+    assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
+    d = {k: tri.STATS[k] - before[k] for k in tri.STATS}
+    assert d["points"] == omega.size and d["warm"] >= 1 and d["warm"] + d["fallback"] <= omega.size

@@ -44,8 +44,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["certified_sigma", "line_sigma", "tridiagonal_sigma", "HopelessStreak", "LAMBDA_TOL", "MAX_GROWTH",
-           "MAX_HYPERBOLIC_COND", "STATS", "FAIL_REASONS"]
+__all__ = ["certified_sigma", "line_sigma", "tridiagonal_sigma", "warm_sigma", "predict_roots", "HopelessStreak",
+           "LAMBDA_TOL", "MAX_GROWTH", "MAX_HYPERBOLIC_COND", "STATS", "FAIL_REASONS", "WARM_START"]
 
 MAX_GROWTH = 1e6  # largest accepted element growth of the LDL^T factorization
 # largest accepted condition number of one hyperbolic rotation: only a breakdown guard, the certificate checks the rest
@@ -67,13 +67,25 @@ HOPELESS = 0.25  # more than this fraction of the roots open after the first dis
 # is picked up. Only the cost changes: a skipped point is computed by the reference path.
 HOPELESS_STREAK = 2
 HOPELESS_RETRY = 4
+# Warm start (the narrow-gap lines): where the reduction is hopeless or skipped, the point's roots are predicted from
+# the full spectra of the line's two previous points (matched by an assignment, extrapolated linearly in nu) and run
+# through the same certificate (_certify, without the hopeless exit, with damped full Weierstrass steps). Only the
+# starting values change: a wrong prediction is refused like any other, never accepted. Opt-in (off by default):
+# measured on the narrow-gap lines it certifies part of the hopeless points only (docs/spectra.md, "Warm start").
+WARM_START = False
+WARM_POLISH = 40  # rounds of the certificate's polish from a warm start (the last few roots converge linearly)
+WARM_STALL = 6  # more than MAX_POLISHED roots still open after this many rounds: the warm start is refused
+WARM_DAMP = 0.4  # a full step moves a root by at most this times the distance to its nearest neighbour
+WARM_FAIL_STREAK = 2  # after this many refused warm starts in a row, only every HOPELESS_RETRY-th point tries one
 
 # return codes of the kernel
 OK, FAIL_GROWTH, FAIL_HYPERBOLIC, FAIL_QL, FAIL_PAIRING, FAIL_TRACE = 0, 1, 2, 3, 4, 5
 FAIL_REASONS = {FAIL_GROWTH: "growth", FAIL_HYPERBOLIC: "hyperbolic", FAIL_QL: "ql", FAIL_PAIRING: "pairing",
                 FAIL_TRACE: "trace"}
 STATS = {"points": 0, "fallback": 0, "growth": 0, "hyperbolic": 0, "ql": 0, "pairing": 0, "trace": 0,
-         "radius": 0, "hopeless": 0, "skipped": 0}
+         "radius": 0, "hopeless": 0, "skipped": 0, "warm": 0, "warm_refused": 0}
+# "warm": points certified from a warm start (not fallbacks); "warm_refused": warm starts tried and refused (those
+# points are fallbacks, counted under the reason of their cold attempt, or "skipped")
 
 # the O(M) determinant of workers.spectrum_structured, at module level here so that numba's disk cache
 # holds it (closures are compiled again in every process)
@@ -709,7 +721,7 @@ def certified_sigma(a_diag: np.ndarray, b_diag: np.ndarray, kappa: np.ndarray, b
     return None, info
 
 
-def _certify(z, bands, gamma, tol, exact_zero, info):
+def _certify(z, bands, gamma, tol, exact_zero, info, *, roots=None, warm=False):
     """Step 4 on the approximations ``z`` of one candidate: the certified eigenvalues, or None (``info["reason"]``).
 
     A candidate whose first inclusion disks leave more than ``HOPELESS`` of the roots open (its reduction lost
@@ -717,16 +729,23 @@ def _certify(z, bands, gamma, tol, exact_zero, info):
     0.05) is given up at once: polishing from there (Durand-Kerner steps) did not converge on any such point,
     and the point goes to the dense fallback without trying the other candidates (where one candidate was
     hopeless, all four were; the retries that certify follow a refused pairing or radius, after polishing).
+
+    ``roots``: (real roots, upper-half roots) to start from instead of pairing ``z`` (a warm start). ``warm``: no
+    hopeless exit, ``WARM_POLISH`` rounds, and every full Weierstrass step damped to ``WARM_DAMP`` times the
+    distance of a root to its nearest neighbour (a start off by more than the spacing otherwise throws roots far
+    out). The certificate itself is the same: the starting values never enter the bound.
     """
     m = bands.shape[0]
-    re, cx = _pair(z)
+    re, cx = _pair(z) if roots is None else (np.sort(np.asarray(roots[0], dtype=float)),
+                                             np.asarray(roots[1], dtype=complex).copy())
+    max_polish = WARM_POLISH if warm else MAX_POLISH
     wr = np.zeros(re.size)
     wc = np.zeros(cx.size, dtype=complex)
     weierstrass_ba(bands, re, cx, np.arange(re.size), np.arange(cx.size), wr, wc)
     # coinciding or overflowing roots give inf/nan corrections: the finite checks below turn them into a
     # dense fallback (reason "radius"), so numpy's warnings about them are not needed
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for rnd in range(MAX_POLISH + 1):
+        for rnd in range(max_polish + 1):
             rr = m * np.abs(wr)
             rc = m * np.abs(wc)
             if not (np.all(np.isfinite(rr)) and np.all(np.isfinite(rc))):
@@ -761,15 +780,20 @@ def _certify(z, bands, gamma, tol, exact_zero, info):
             if not bad_r.any() and not bad_c.any():
                 info["rounds"] = rnd
                 return np.concatenate([re, cx, np.conj(cx)])
-            if rnd == 0 and bad_r.sum() + bad_c.sum() > HOPELESS * m:
+            if rnd == 0 and not warm and bad_r.sum() + bad_c.sum() > HOPELESS * m:
                 info["reason"] = "hopeless"
                 return None
-            if rnd == MAX_POLISH:
+            if warm and rnd >= WARM_STALL and bad_r.sum() + bad_c.sum() > MAX_POLISHED:
+                info["reason"] = "radius"  # still many roots open: a start that does not converge (costly to keep)
+                return None
+            if rnd == max_polish:
                 break
             ir = np.flatnonzero(bad_r)
             ic = np.flatnonzero(bad_c)
             info["polished"] += ir.size + ic.size
             if ir.size + ic.size > MAX_POLISHED:  # a full Jacobi step is cheaper than the updates
+                if warm:
+                    wr, wc = _damped(re, cx, wr, wc)
                 re = re - wr
                 cx = cx - wc
                 crossed = np.flatnonzero(cx.imag <= 0)
@@ -813,6 +837,68 @@ def _certify(z, bands, gamma, tol, exact_zero, info):
     return None
 
 
+def _damped(re, cx, wr, wc):
+    """Weierstrass steps shortened to ``WARM_DAMP`` times each root's distance to its nearest neighbour (the
+    conjugates included) and to 1e-3 of the spectral scale; non-finite steps become 0 (the root stays)."""
+    allz = np.concatenate([re.astype(complex), cx, np.conj(cx)])
+    if allz.size < 2:
+        return wr, wc
+    order = np.argsort(allz.real)
+    near = np.full(allz.size, np.inf)
+    zs = allz[order]
+    for lag in range(1, 9):  # neighbours by real part: enough for the nearest one in these spectra, O(M)
+        d = np.abs(zs[lag:] - zs[:-lag])
+        near[order[lag:]] = np.minimum(near[order[lag:]], d)
+        near[order[:-lag]] = np.minimum(near[order[:-lag]], d)
+    scale = max(1.0, float(np.abs(allz).max()))
+    cap = np.minimum(WARM_DAMP * near, 1e-3 * scale)
+    wr = np.where(np.isfinite(wr), wr, 0.0)
+    wc = np.where(np.isfinite(wc), wc, 0.0)
+    fr = np.minimum(1.0, cap[:re.size] / np.maximum(np.abs(wr), 1e-300))
+    fc = np.minimum(1.0, cap[re.size:re.size + cx.size] / np.maximum(np.abs(wc), 1e-300))
+    return wr * fr, wc * fc
+
+
+def predict_roots(history, nu: float):
+    """Starting roots at ``nu`` from the full spectra of the line's last two points ``history`` =
+    [(nu0, re0, cx0), (nu1, re1, cx1)]: the real roots and the upper-half roots of the two points are matched by an
+    optimal assignment (``scipy.optimize.linear_sum_assignment`` on the distances; the counts may differ, unmatched
+    roots of the last point stay where they are) and extrapolated linearly in nu; a complex root that the
+    extrapolation pushes below the real axis keeps its last imaginary part. Returns (real roots, upper-half roots)
+    with the types of the last point (the certificate's polish re-types pairs that land on the axis)."""
+    from scipy.optimize import linear_sum_assignment
+
+    (nu0, r0, c0), (nu1, r1, c1) = history[-2], history[-1]
+    t = (nu - nu1) / (nu1 - nu0) if nu1 != nu0 else 0.0
+
+    def extrap(z0, z1):
+        out = z1.copy()
+        if z0.size and z1.size:
+            i0, i1 = linear_sum_assignment(np.abs(z0[:, None] - z1[None, :]))
+            out[i1] = z1[i1] + t * (z1[i1] - z0[i0])
+        return out
+
+    re = np.sort(extrap(r0.astype(complex), r1.astype(complex)).real)
+    cx = extrap(c0, c1)
+    cx = np.where(cx.imag > 0, cx, cx.real + 1j * np.abs(c1.imag))
+    return re, cx
+
+
+def warm_sigma(bands: np.ndarray, gamma: float, roots, tol: float = LAMBDA_TOL, exact_zero: bool = False):
+    """All eigenvalues of B A with max Re lambda certified to ``tol``, from the starting roots ``roots`` =
+    (real roots, upper-half roots) instead of a reduction: ``(sigma, info)``, ``sigma`` None when refused. The
+    certificate is that of :func:`certified_sigma` (the disks of det(z - B A)), so a wrong start is refused, never
+    accepted; it must hold M roots in all (reals + 2 x pairs), else it is refused at once (reason "count")."""
+    info = {"polished": 0, "rounds": 0, "reason": "count"}
+    re, cx = roots
+    if re.size + 2 * cx.size != bands.shape[0]:
+        return None, info
+    sigma = _certify(None, bands, gamma, tol, exact_zero, info, roots=(re, cx), warm=True)
+    if sigma is not None:
+        info.pop("reason", None)
+    return sigma, info
+
+
 def _retype(re: np.ndarray, cx: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The complex roots ``cx[idx]`` (upper half plane, one per conjugate pair) replaced by two real roots each,
     Re z -+ |Im z| (a pair that the iteration pushes onto the real axis splits into two real eigenvalues there);
@@ -832,11 +918,32 @@ class HopelessStreak:
 
     def __init__(self):
         self.streak = 0
+        self.history: list = []  # (nu, real roots, upper-half roots) of the line's last two points (warm starts)
+        self.warm_fail = 0  # refused warm starts in a row
 
     def attempt(self) -> bool:
         if self.streak < HOPELESS_STREAK:
             return True
         return (self.streak - HOPELESS_STREAK) % HOPELESS_RETRY == HOPELESS_RETRY - 1
+
+    def attempt_warm(self) -> bool:
+        """A warm start is possible (two previous spectra) and not deep in a run of refused ones."""
+        if len(self.history) < 2:
+            return False
+        if self.warm_fail < WARM_FAIL_STREAK:
+            return True
+        return (self.warm_fail - WARM_FAIL_STREAK) % HOPELESS_RETRY == HOPELESS_RETRY - 1
+
+    def push(self, nu: float | None, sigma: np.ndarray | None) -> None:
+        """Keep the full spectrum of the point just computed (certified or dense) as a start for the next ones."""
+        if nu is None or sigma is None:
+            self.history = []
+            return
+        sigma = np.asarray(sigma, dtype=complex)
+        scale = max(1.0, float(np.abs(sigma).max(initial=0.0)))
+        real = np.abs(sigma.imag) <= PAIR_TOL * scale
+        up = sigma[~real & (sigma.imag > 0)]
+        self.history = [*self.history[-1:], (float(nu), np.sort(sigma.real[real]), up[np.argsort(up.real)])]
 
     def record(self, info: dict | None) -> None:
         if info is None or info.get("reason") == "hopeless":
@@ -845,22 +952,46 @@ class HopelessStreak:
             self.streak = 0
 
 
-def line_sigma(a_diag, b_diag, kappa, bands, gamma, *, exact_zero: bool, streak: HopelessStreak | None):
+def line_sigma(a_diag, b_diag, kappa, bands, gamma, *, exact_zero: bool, streak: HopelessStreak | None,
+               nu: float | None = None, dense=None, warm: bool | None = None):
     """:func:`certified_sigma` for a point of an omega line, or None where the caller must use the dense path.
 
     ``streak`` (the line's :class:`HopelessStreak`, or None for a point alone) skips the attempt deep in a run of
     hopeless points; a skipped point counts as a point, a fallback and ``skipped`` in :data:`STATS`, a refused one
-    as a fallback with its reason."""
+    as a fallback with its reason. ``warm`` (default :data:`WARM_START`), with ``nu`` and a ``streak``: a point
+    that is hopeless or skipped is first tried from the roots predicted from the line's previous spectra
+    (:func:`predict_roots`, :func:`warm_sigma`); certified so, it counts as ``warm`` and not as a fallback.
+    ``dense``: a callable computing the point's eigenvalues by the reference path; with it, a refused point is
+    computed here (and its spectrum kept for the next warm start) and the result is never None."""
+    warm = WARM_START if warm is None else warm
     if streak is None or streak.attempt():
         sigma, info = certified_sigma(a_diag, b_diag, kappa, bands, gamma, exact_zero=exact_zero)
-        if sigma is None:
-            _fail(info)
     else:
         sigma, info = None, None
-        for key in ("points", "fallback", "skipped"):
-            STATS[key] += 1
+        STATS["points"] += 1
     if streak is not None:
         streak.record(info)
+    if sigma is None and warm and streak is not None and nu is not None and (info is None or info.get("reason")
+                                                                           == "hopeless") and streak.attempt_warm():
+        sigma, winfo = warm_sigma(bands, gamma, predict_roots(streak.history, nu), exact_zero=exact_zero)
+        if sigma is not None:
+            STATS["warm"] += 1
+            streak.warm_fail = 0
+        else:
+            STATS["warm_refused"] += 1
+            streak.warm_fail += 1
+    elif sigma is None and streak is not None and streak.warm_fail >= WARM_FAIL_STREAK:
+        streak.warm_fail += 1  # a point skipped by the warm gate continues its run
+    if sigma is None:
+        if info is None:
+            STATS["fallback"] += 1
+            STATS["skipped"] += 1
+        else:
+            _fail(info)
+        if dense is not None:
+            sigma = dense()
+    if streak is not None:
+        streak.push(nu, sigma)
     return sigma
 
 

@@ -134,10 +134,11 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     if method == "dense":
         sigma = np.linalg.eigvals(bands_to_dense(bands))
     elif method == "tridiagonal":
+        # not certified (nor from a warm start, workers.spectrum_tridiagonal.WARM_START), or skipped deep in a run of
+        # hopeless points: the reference path, computed by line_sigma so that its spectrum starts the next point
         sigma = _tri.line_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0,
-                                streak=tracker.hopeless if tracker is not None else None)
-        if sigma is None:  # not certified, or skipped deep in a run of hopeless points: the reference path
-            sigma = np.linalg.eigvals(bands_to_dense(bands))
+                                streak=tracker.hopeless if tracker is not None else None, nu=nu,
+                                dense=lambda: np.linalg.eigvals(bands_to_dense(bands)))
     else:
         sigma, _ = structured_sigma(bands, nu, tracker)
     if chi == 0.0:

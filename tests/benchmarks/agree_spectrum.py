@@ -38,7 +38,9 @@ def main():
     ap.add_argument("--points", type=int, default=25)
     ap.add_argument("--near", type=int, default=0, help="omega points around the s = -1 boundary, per lattice")
     ap.add_argument("--method", default="tridiagonal", choices=("tridiagonal", "structured"))
+    ap.add_argument("--warm", action="store_true", help="tridiagonal: warm-start hopeless and skipped points")
     args = ap.parse_args()
+    tri.WARM_START = args.warm
     n = worst = flips = 0
     for k in ss.STATS:
         ss.STATS[k] = 0

@@ -1,7 +1,7 @@
 """Where the CPU time of a work unit goes: per-component CPU seconds of ``workers.unit.compute_unit``, in one process.
 
     python tests/benchmarks/profile_unit.py [--cells 200] [--omega-num 41] [--c1 0.05 0.564 0.821 0.95]
-                                            [--spectrum tridiagonal] [--no-skip]
+                                            [--spectrum tridiagonal] [--no-skip] [--warm] [--compare-warm]
 
 Runs the units of the end-to-end benchmark's grid (``bench_end_to_end.py``: omega from -0.1 to 0.6, Gamma = 0.04,
 h = 0.05, both branches, ``[verdict] factors = []``), one c1 per unit, after one warm-up unit (numba's cache and
@@ -12,6 +12,8 @@ determinant sweeps), the dense fallbacks (``eigvals``), the continuation (``_arc
 ``_tangent``), the leading eigenmode (``_inverse_iteration``). Prints CPU ms per unit and per point, the share of
 each component and the tridiagonal path's counters (fallbacks, hopeless, skipped). ``--no-skip`` turns off the
 skipping of hopeless runs (``HOPELESS_STREAK``) for a before/after in one process (``--compare`` runs both).
+``--warm`` turns on the warm start of hopeless and skipped points (``WARM_START``); ``--compare-warm`` runs without,
+then with it (both with the skipping), in this process.
 """
 
 from __future__ import annotations
@@ -53,16 +55,18 @@ def _wrap(owner, name: str, key: str | None = None) -> None:
 
 
 for _owner, _name in ((tri, "sigma_candidate"), (tri, "weierstrass_ba"), (tri, "candidate_growths"), (tri, "_pair"),
-                      (tri, "certified_sigma"), (stab, "_inverse_iteration"), (stab.np.linalg, "eigvals"),
+                      (tri, "certified_sigma"), (tri, "warm_sigma"), (tri, "predict_roots"),
+                      (stab, "_inverse_iteration"), (stab.np.linalg, "eigvals"),
                       (cont.Continuation, "_newton_at"), (cont.Continuation, "_arclength_newton"),
                       (cont.Continuation, "_tangent")):
     _wrap(_owner, _name)
 
 
-def run(cells: int, omega_num: int, c1_values, spectrum: str, skip: bool) -> None:
+def run(cells: int, omega_num: int, c1_values, spectrum: str, skip: bool, warm: bool = False) -> None:
     omega = np.linspace(-0.1, 0.6, omega_num)
-    saved = tri.HOPELESS_STREAK
+    saved, saved_warm = tri.HOPELESS_STREAK, tri.WARM_START
     tri.HOPELESS_STREAK = saved if skip else 10**9
+    tri.WARM_START = warm
     # warm-up: points with a state, so that every kernel is loaded from numba's cache here
     compute_unit(np.linspace(0.1, 0.3, 3), [0.5], H, GAMMA, -1, cells=cells, spectrum=spectrum, verdict={"factors": []})
     CPU.clear()
@@ -79,9 +83,9 @@ def run(cells: int, omega_num: int, c1_values, spectrum: str, skip: bool) -> Non
             points += omega.size
             print(f"cells={cells} {spectrum} branch {branch:+d} c1 {c1:.3f}: {1e3 * dt:7.0f} ms CPU, "
                   f"{1e3 * dt / omega.size:6.1f} ms/point", flush=True)
-    tri.HOPELESS_STREAK = saved
-    print(f"cells={cells} {spectrum} (skip hopeless runs: {skip}): {points} points, {total:.2f} s CPU = "
-          f"{1e3 * total / points:.1f} ms/point; counters {dict(tri.STATS)}")
+    tri.HOPELESS_STREAK, tri.WARM_START = saved, saved_warm
+    print(f"cells={cells} {spectrum} (skip hopeless runs: {skip}, warm start: {warm}): {points} points, "
+          f"{total:.2f} s CPU = {1e3 * total / points:.1f} ms/point; counters {dict(tri.STATS)}")
     for k in sorted(CPU, key=CPU.get, reverse=True):
         print(f"    {k:20s} {CPU[k]:7.2f} s CPU {100 * CPU[k] / total:5.1f} %  {CALLS[k]:6d} calls "
               f"{1e3 * CPU[k] / CALLS[k]:7.2f} ms/call")
@@ -95,9 +99,15 @@ def main() -> int:
     ap.add_argument("--spectrum", default="tridiagonal")
     ap.add_argument("--no-skip", action="store_true", help="do not skip the attempts in runs of hopeless points")
     ap.add_argument("--compare", action="store_true", help="without, then with the skipping, in this process")
+    ap.add_argument("--warm", action="store_true", help="warm-start hopeless and skipped points (WARM_START)")
+    ap.add_argument("--compare-warm", action="store_true", help="without, then with the warm start, in this process")
     args = ap.parse_args()
-    for skip in ((False, True) if args.compare else (not args.no_skip,)):
-        run(args.cells, args.omega_num, args.c1, args.spectrum, skip)
+    if args.compare_warm:
+        runs = [(not args.no_skip, False), (not args.no_skip, True)]
+    else:
+        runs = [(skip, args.warm) for skip in ((False, True) if args.compare else (not args.no_skip,))]
+    for skip, warm in runs:
+        run(args.cells, args.omega_num, args.c1, args.spectrum, skip, warm)
     print(f"load average: {os.getloadavg()}")
     return 0
 
