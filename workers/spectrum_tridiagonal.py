@@ -34,6 +34,11 @@ O(M^3) dense Hessenberg QR, in four steps (numba kernels):
    :data:`STATS`). So no eigenvalue of B A, unstable or not, can be missed by more than the bound: far from
    the leading one the roots may be coarse (their disks are then large, but far below the top).
 
+Opt-in (``WARM_START``, off by default): a point of an omega line whose reduction is hopeless (or skipped deep
+in a hopeless run) is first tried from roots predicted from the line's two previous full spectra
+(:func:`predict_roots`) through the same certificate (:func:`warm_sigma`); only the starting values differ, so a
+wrong prediction is refused, never accepted (docs/spectra.md, "Warm start of the hopeless points").
+
 The certificate is exact up to the rounding of the O(M) determinant evaluations, the assumption any
 floating-point eigensolver makes about its backward error. :func:`tridiagonal_sigma` (steps 1-3, then the
 same test against the tridiagonal's own characteristic polynomial) is kept as a diagnostic of the reduction.
