@@ -1,6 +1,7 @@
 """Per-point cost of the phase-locked spectrum: the tridiagonal (or structured) path against LAPACK's dense eigenvalues.
 
     python tests/benchmarks/bench_spectrum.py [--points 40] [--cells 50 100 200 400] [--method tridiagonal]
+                                              [--c1 0.6] [--warm]
 
 Along one omega line (c1 = 0.6, (Gamma, h) = (0.04, -0.05), branch -1, ``--points`` omega values over the
 whole branch), at each lattice size: the time per point of ``np.linalg.eigvals`` of the M x M matrix B A,
@@ -9,7 +10,9 @@ iteration of workers.spectrum_structured, warm-started along the line; both dens
 certify, and that time is included), what fraction of its points it certified, and the largest
 |difference of max Re lambda|; then the growth of both costs from the smallest to the largest lattice.
 Then the leading-eigenmode cost (inverse iteration on the band, O(M)) against the former dense way
-(dense B A, dense A y, dense solve). One run, as ratios (the machine may be shared).
+(dense B A, dense A y, dense solve). One run, as ratios (the machine may be shared). ``--c1`` picks another line
+(0.95: the narrow gap, where the reductions are hopeless at 200 cells); ``--warm`` turns on the tridiagonal path's
+warm start of hopeless points (``workers.spectrum_tridiagonal.WARM_START``).
 """
 
 from __future__ import annotations
@@ -33,10 +36,10 @@ from workers.states import solve_line  # noqa: E402
 C1, H, GAMMA, BRANCH = 0.6, -0.05, 0.04, -1
 
 
-def states(cells, points):
+def states(cells, points, c1=C1):
     chi = cf.chi(H, GAMMA)
     omega = np.linspace(BRANCH * chi + 0.005, 0.45, points)
-    line = solve_line(omega, C1, H, GAMMA, BRANCH, cells=cells, keep_states=True, with_mode=False)
+    line = solve_line(omega, c1, H, GAMMA, BRANCH, cells=cells, keep_states=True, with_mode=False)
     z = np.conj(cf.zeta(H, GAMMA, BRANCH))
     return [(s.nu, (z * s.psi).real, s.lattice) for s in line.states if s.psi is not None], chi
 
@@ -64,12 +67,15 @@ def main():
     ap.add_argument("--points", type=int, default=40)
     ap.add_argument("--cells", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--method", default="tridiagonal", choices=("tridiagonal", "structured"))
+    ap.add_argument("--c1", type=float, default=C1)
+    ap.add_argument("--warm", action="store_true", help="tridiagonal: warm-start hopeless points (WARM_START)")
     args = ap.parse_args()
+    tri.WARM_START = args.warm
     ss._kernels()
     tri._kernel()
     per = {}
     for cells in args.cells:
-        pts, chi = states(cells, args.points)
+        pts, chi = states(cells, args.points, args.c1)
         for nu, phi, lat in pts[:2]:  # untimed: numba's first calls (compilation or its disk cache) and LAPACK's
             phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False)
             phase_locked_spectrum(phi, lat, nu, chi, GAMMA, BRANCH, with_mode=False, method=args.method,
