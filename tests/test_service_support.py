@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 
 from sweep.runner import BLAS_ENV  # noqa: E402  (one definition: the runner's)
+from sweep.service.client import IdempotentRetry  # the product's transport: a GET resent once on a new connection
 from tests.conftest import reference_atlas  # noqa: F401  (re-exported for the service tests)
 from tests.ports import PortReservation, refused_port, uvicorn_port
 
@@ -113,8 +114,8 @@ class Service:
                     continue
                 self.url = f"http://127.0.0.1:{self.port}"
             try:
-                h = httpx.get(self.url + "/v1/health", timeout=2).json()
-                if h["scheduler"]["connected"] or not connected:
+                r = httpx.get(self.url + "/v1/health", timeout=2)
+                if r.status_code == 200 and (r.json()["scheduler"]["connected"] or not connected):
                     return self
             except (httpx.HTTPError, ValueError):
                 pass
@@ -147,25 +148,6 @@ class Service:
         kill_group(self.proc)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.wait(timeout=10)
-
-
-class IdempotentRetry(httpx.HTTPTransport):
-    """A transport that sends a GET or HEAD again, once, when the connection closed under it before any response.
-
-    The service closes a connection that sends no request head within its header timeout (20 s) after the
-    previous response (issue 13: idle sockets are a way down). A test client that was idle about that long
-    (while it restarted a dask scheduler on a loaded machine, say) can send its next request on the
-    connection just as the service closes it: "Server disconnected without sending a response". Sending an
-    idempotent request again on a new connection is what HTTP clients do then (RFC 9110 §9.2.2); a POST, a
-    PATCH or a DELETE is never sent twice."""
-
-    def handle_request(self, request: httpx.Request) -> httpx.Response:
-        try:
-            return super().handle_request(request)
-        except httpx.RemoteProtocolError:
-            if request.method not in ("GET", "HEAD"):
-                raise
-            return super().handle_request(request)
 
 
 def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> dict:

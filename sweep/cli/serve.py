@@ -34,7 +34,7 @@ def _positive_float(name: str):
             value = float(text)
         except ValueError:
             raise InputError(f"`{name}` must be a positive number (got {text!r})") from None
-        if not value > 0:
+        if not value > 0 or value == float("inf"):
             raise InputError(f"`{name}` must be a positive number (got {value})")
         return value
 
@@ -92,6 +92,11 @@ def register(subparsers) -> None:
                    help=f"seconds a request body may take to arrive after its head (default {d.body_timeout:g})")
     p.add_argument("--handshake-timeout", type=_positive_float("--handshake-timeout"), default=d.handshake_timeout,
                    help=f"seconds a TLS handshake (--tls-cert) may take (default {d.handshake_timeout:g})")
+    p.add_argument("--rate-limit", type=_positive_float("--rate-limit"), default=d.rate_limit, metavar="PER_SECOND",
+                   help=f"requests a second per user (per client address without a valid token), sustained; "
+                        f"over it 429 with Retry-After (default {d.rate_limit:g})")
+    p.add_argument("--rate-burst", type=int_at_least("--rate-burst", 1), default=d.rate_burst, metavar="N",
+                   help=f"requests at once within --rate-limit (the bucket's size; default {d.rate_burst})")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
     p.add_argument("--log-max-bytes", type=int_at_least("--log-max-bytes", 1024), default=d.log_max_bytes,
@@ -287,7 +292,8 @@ def _serve(args) -> int:
                            body_timeout=args.body_timeout, handshake_timeout=args.handshake_timeout,
                            tls_cert=Path(args.tls_cert).resolve() if args.tls_cert else None,
                            tls_key=Path(args.tls_key).resolve() if args.tls_key else None,
-                           behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes)
+                           behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes,
+                           rate_limit=args.rate_limit, rate_burst=args.rate_burst)
     db = _open_db(args)
     try:
         has_tokens = db.has_tokens()

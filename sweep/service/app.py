@@ -40,6 +40,7 @@ from sweep.service.config import ServiceConfig
 from sweep.service.db import ACTIVE, TERMINAL, Database
 from sweep.service.dispatcher import Dispatcher, fair_order
 from sweep.service.guard import one_line
+from sweep.service.ratelimit import RateLimit
 from sweep.service.streams import EventStreams
 from sweep.service.summaries import BrokenProcessPool, SummaryProcess
 from sweep.spec import CampaignSpec, canonical_json, estimate_size, loads_spec_text, parse_spec, spec_hash
@@ -832,6 +833,13 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     app.add_middleware(_PollFastPath, lookup=poll_lookup, stream_refusal=stream_refusal,
                        retry_after=config.retry_after)
+
+    def rate_key(authorization: str | None) -> str | None:
+        user = fast_user(authorization)
+        return None if user is None else user.name
+
+    # added last: outside the fast path, every request takes a token of its user's (or address's) bucket first
+    app.add_middleware(RateLimit, rate=config.rate_limit, burst=config.rate_burst, identify=rate_key)
     app.openapi = lambda: _openapi(app)
     return app
 
@@ -896,6 +904,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     problem_ref = {"schema": {"$ref": "#/components/schemas/Problem"}}
     for path in schema.get("paths", {}).values():
         for op in path.values():
+            # any request may be over its user's (or address's) request rate (sweep.service.ratelimit)
+            op.setdefault("responses", {}).setdefault("429", {"description": "over a cap or the request rate "
+                                                                             "(see Retry-After)"})
             for code, resp in op.get("responses", {}).items():
                 if code.isdigit() and int(code) >= 400:
                     resp["content"] = {PROBLEM: problem_ref}

@@ -7,22 +7,36 @@ The server URL: ``--server``, else ``$SWEEP_SERVER``, else ``http://127.0.0.1:87
 :class:`WatchProgress` folds a campaign's events into what ``sweep watch`` shows: it starts from the
 campaign's current progress (or from zero when replaying from the start), takes the rate the service
 reports in its ``unit`` events, and never moves backwards within a run.
+
+:class:`IdempotentRetry` is the client's transport: a GET or HEAD whose connection the service closed under it
+before any response (the service closes idle keep-alive connections) is sent once more on a new connection; a
+POST, PATCH or DELETE never is. :meth:`ServiceClient.request` and the event stream honour a 429's
+``Retry-After`` for a GET (the service's request-rate limit, :mod:`sweep.service.ratelimit`, and its stream
+cap): they wait that long and ask again, at most :data:`RATE_RETRIES` times, each wait at most
+:data:`MAX_RETRY_AFTER` seconds; past that, or for another method, the 429 is the error.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import httpx  # (this module is imported only by the commands that talk to a service)
+
 from sweep.errors import InputError, SweepError
 
-__all__ = ["ServiceClient", "ServiceError", "WatchProgress", "resolve_server", "resolve_token", "DEFAULT_SERVER"]
+__all__ = ["ServiceClient", "ServiceError", "WatchProgress", "IdempotentRetry", "retry_after", "resolve_server",
+           "resolve_token", "DEFAULT_SERVER", "RATE_RETRIES", "MAX_RETRY_AFTER"]
 
 DEFAULT_SERVER = "http://127.0.0.1:8750"
+RATE_RETRIES = 5  # a GET answered 429 is asked again at most this many times
+MAX_RETRY_AFTER = 60.0  # seconds: a longer Retry-After is not waited for (the 429 is the error)
+IDEMPOTENT = frozenset({"GET", "HEAD"})
 
 
 class ServiceError(SweepError):
@@ -129,13 +143,41 @@ class WatchProgress:
         return f"{cid} {self.points_done}/{self.points_total} {self.describe()}"
 
 
-class ServiceClient:
-    def __init__(self, server: str, token: str | None = None, timeout: float = 30.0):
-        import httpx
+class IdempotentRetry(httpx.HTTPTransport):
+    """A transport that sends a GET or HEAD again, once, when the connection closed under it before any response.
 
+    The service closes a connection that sends no request head within its header timeout (20 s) after the
+    previous response, and an idle keep-alive connection after 5 s (issue 13: idle sockets are a way down).
+    A client idle about that long can send its next request on the connection just as the service closes
+    it: "Server disconnected without sending a response" (httpx's RemoteProtocolError). Sending an
+    idempotent request again on a new connection is what HTTP clients do then (RFC 9110 §9.2.2); a POST, a
+    PATCH or a DELETE is never sent twice (it may have been acted on)."""
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        try:
+            return super().handle_request(request)
+        except httpx.RemoteProtocolError:
+            if request.method not in IDEMPOTENT:
+                raise
+            return super().handle_request(request)
+
+
+def retry_after(response) -> float | None:
+    """The seconds a 429 asks to wait (its ``Retry-After`` in seconds), None if it names none or too long."""
+    try:
+        seconds = float(response.headers.get("retry-after", ""))
+    except ValueError:
+        return None
+    return seconds if 0 <= seconds <= MAX_RETRY_AFTER else None
+
+
+class ServiceClient:
+    def __init__(self, server: str, token: str | None = None, timeout: float = 30.0,
+                 rate_retries: int = RATE_RETRIES):
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.server = server
-        self.http = httpx.Client(base_url=server + "/v1", headers=headers, timeout=timeout)
+        self.server, self.rate_retries = server, rate_retries
+        self.http = httpx.Client(base_url=server + "/v1", headers=headers, timeout=timeout,
+                                 transport=IdempotentRetry())
 
     def close(self) -> None:
         self.http.close()
@@ -147,20 +189,26 @@ class ServiceClient:
         self.close()
 
     def request(self, method: str, path: str, **kw) -> Any:
-        import httpx
-
-        try:
-            r = self.http.request(method, path, **kw)
-        except httpx.HTTPError as exc:
-            raise ServiceError(f"cannot reach the service at {self.server}: {exc}") from None
+        tries = 0
+        while True:
+            try:
+                r = self.http.request(method, path, **kw)
+            except httpx.HTTPError as exc:
+                raise ServiceError(f"cannot reach the service at {self.server}: {exc}") from None
+            wait = retry_after(r) if r.status_code == 429 and method.upper() in IDEMPOTENT else None
+            if wait is None or tries >= self.rate_retries:
+                break
+            tries += 1
+            time.sleep(max(wait, 0.1))
         if r.status_code >= 400:
             try:
                 problem = r.json()
             except ValueError:
                 problem = {"detail": r.text[:300]}
             detail = problem.get("detail") or problem.get("title") or r.reason_phrase
-            raise ServiceError(f"{r.status_code} {problem.get('title', r.reason_phrase)}: {detail}", r.status_code,
-                               problem)
+            again = f" (after {tries} waits for Retry-After)" if tries else ""
+            raise ServiceError(f"{r.status_code} {problem.get('title', r.reason_phrase)}: {detail}{again}",
+                               r.status_code, problem)
         return r.json() if r.content else None
 
     def submit(self, spec_path: Path, *, priority: int = 0, idempotency_key: str | None = None) -> dict:
@@ -176,17 +224,21 @@ class ServiceClient:
 
     def stream_events(self, cid: str, after: int = 0) -> Iterator[dict]:
         """Server-sent events of a campaign until it ends (reconnecting with ``Last-Event-ID`` if dropped)."""
-        import httpx
-
-        last, failures = after, 0
+        last, failures, refused = after, 0, 0
         while True:
             try:
                 with self.http.stream("GET", f"/campaigns/{cid}/events", params={"after": last},
                                       headers={"Accept": "text/event-stream", "Last-Event-ID": str(last)},
                                       timeout=httpx.Timeout(30.0, read=60.0)) as r:
+                    if r.status_code == 429 and refused < self.rate_retries and retry_after(r) is not None:
+                        refused += 1  # over the request rate or the stream cap: wait as asked, then again
+                        r.read()
+                        time.sleep(max(retry_after(r), 0.1))
+                        continue
                     if r.status_code >= 400:
                         r.read()
                         self._raise(r)
+                    refused = 0
                     failures = 0
                     kind, data = None, []
                     for line in r.iter_lines():
@@ -206,8 +258,6 @@ class ServiceClient:
                 failures += 1
                 if failures > 5:
                     raise ServiceError(f"lost the event stream of {cid}: {exc}") from None
-                import time
-
                 time.sleep(min(2 ** failures * 0.25, 5))
 
     @staticmethod

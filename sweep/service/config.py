@@ -40,6 +40,10 @@ class ServiceConfig:
     stream_max_seconds: float = 1800.0  # an event stream is closed after this long (the client reconnects)
     page_max_bytes: int = 1_000_000  # a page of `GET /campaigns` (and of events) stops at about this size
     cache_max_bytes: int = 32_000_000  # the serialized campaigns and summaries kept in memory
+    # requests a second per user (per client address without a valid token), sustained, and at once on a
+    # full bucket (sweep.service.ratelimit): over it, 429 with Retry-After before any route
+    rate_limit: float = 100.0
+    rate_burst: int = 500
     # the front door (sweep.service.guard): a request head must arrive within header_timeout seconds and fit
     # in max_header_bytes; past max_connections (TLS handshakes in progress included) the connection that has
     # waited longest for a head or for the end of its handshake is closed
