@@ -101,7 +101,8 @@ def test_a_user_over_the_rate_gets_429_and_others_do_not(limited):
 
 def test_clients_without_a_valid_token_share_their_address_bucket(limited):
     """No token and a wrong token count against the client's address, and every loopback address is one
-    address: a local account cannot get a fresh bucket by sending from 127.0.0.2."""
+    address: a local account cannot get a fresh bucket by sending from 127.0.0.2, nor by naming another
+    address in X-Forwarded-For."""
     other = httpx.HTTPTransport(local_address="127.0.0.2")
     try:
         with httpx.Client(transport=other) as probe:
@@ -115,9 +116,10 @@ def test_clients_without_a_valid_token_share_their_address_bucket(limited):
         t0 = time.monotonic()
         codes: dict[str, list[int]] = {"anon": [], "wrong": []}
         refusal = None
-        for _ in range(200):  # alternately, until each has been refused
+        for i in range(200):  # alternately, until each has been refused
             for name, c in (("anon", anon), ("wrong", wrong)):
-                r = c.get("/health")
+                # a new X-Forwarded-For each time (uvicorn believes it from 127.0.0.1): still one address
+                r = c.get("/health", headers={"X-Forwarded-For": f"198.51.100.{i % 250}"})
                 codes[name].append(r.status_code)
                 if r.status_code == 429:
                     refusal = r

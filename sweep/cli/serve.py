@@ -338,9 +338,11 @@ def _serve(args) -> int:
 
     tls = {"ssl_certfile": os.fspath(config.tls_cert), "ssl_keyfile": os.fspath(config.tls_key)} \
         if config.tls_cert else {}
-    serve(Guard(app, args.host, args.port, open_mode), limits, host=args.host, port=args.port, workers=1,
-          log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None, lifespan="on",
-          access_log=args.access_log, timeout_keep_alive=config.keep_alive_timeout, server_header=False, **tls)
+    # every request meets the front door's checks, then the request-rate limit, then the application
+    serve(Guard(app.state.rate_limited(app), args.host, args.port, open_mode), limits, host=args.host,
+          port=args.port, workers=1, log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None,
+          lifespan="on", access_log=args.access_log, timeout_keep_alive=config.keep_alive_timeout,
+          server_header=False, **tls)
     return 0
 
 

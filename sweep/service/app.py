@@ -838,8 +838,10 @@ def create_app(config: ServiceConfig) -> FastAPI:
         user = fast_user(authorization)
         return None if user is None else user.name
 
-    # added last: outside the fast path, every request takes a token of its user's (or address's) bucket first
-    app.add_middleware(RateLimit, rate=config.rate_limit, burst=config.rate_burst, identify=rate_key)
+    # the request-rate limit's layer, for the server to put in front of the application (outside FastAPI: a
+    # refused request meets none of the framework, its telemetry hooks and error middleware included)
+    app.state.rate_limited = functools.partial(RateLimit, rate=config.rate_limit, burst=config.rate_burst,
+                                               identify=rate_key)
     app.openapi = lambda: _openapi(app)
     return app
 

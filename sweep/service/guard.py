@@ -264,6 +264,9 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             self._too_big = self._over(len(self.url), head)
             if self._too_big is None:
                 self._in_body = True  # until on_message_complete (in this read, for a request without a body)
+                # the socket's peer, which uvicorn's proxy-headers middleware leaves alone (it rewrites
+                # `client` from an X-Forwarded-For that any local account can send): the rate limit's address
+                self.scope["sweep.peer"] = self.client
                 super().on_headers_complete()
 
         def on_body(self, body: bytes) -> None:

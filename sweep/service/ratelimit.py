@@ -4,10 +4,12 @@ Every HTTP request (an event-stream open and a long poll included: each is one r
 a bucket: the bucket of the user of its bearer token when the token is valid, else the bucket of the
 client's address. A bucket holds at most ``burst`` tokens and refills at ``rate`` tokens a second; a request
 that finds it empty is answered 429 (problem+json, as every error of the service) with a ``Retry-After`` of
-the whole seconds until the bucket holds a token again (at least 1), by :class:`RateLimit`, an ASGI layer
-outside FastAPI's routing, validation and dependencies. The user is found the way the service's fast path
-finds it (the token's hash among the active tokens, re-read only when the database changed), so a refused
-request costs the loop a hash and a dictionary lookup, never a route.
+the whole seconds until the bucket holds a token again (at least 1), by :class:`RateLimit`, the ASGI layer
+between the front door (:class:`sweep.service.guard.Guard`) and the application: a refused request meets
+nothing of FastAPI (its routing, validation, dependencies, error middleware and telemetry hooks). The user
+is found the way the service's fast path finds it (the token's hash among the active tokens, re-read only
+when the database changed), so a refused request costs the loop a hash and a dictionary lookup, never a
+route.
 
 A refusal is sent :data:`REFUSAL_HOLD` seconds after the request (its ``Retry-After`` counted from then):
 an HTTP/1.1 connection carries one request at a time, so a client that asks again at once, on the same
@@ -27,7 +29,8 @@ dropped, and past ``max_keys`` buckets of a kind the least recently used is drop
 of many addresses a fresh bucket; the memory stays bounded whatever the number of addresses). An address
 bucket is that of the client's network as far as one client can choose its address: every loopback
 address of IPv4 (any local account can send from any of 127.0.0.0/8) is one bucket, and an IPv6 address
-counts by its /64.
+counts by its /64. The address is the socket's peer, never ``X-Forwarded-For``: uvicorn takes that header
+from any connection from 127.0.0.1, and every local account can send it.
 """
 
 from __future__ import annotations
@@ -133,7 +136,9 @@ class RateLimit:
         if user is not None:
             wait, who = self.users.take(user), f"user {user}"
         else:
-            client = scope.get("client")
+            # the socket's peer (sweep.service.guard), not `client`: uvicorn takes that from X-Forwarded-For
+            # on a connection from 127.0.0.1, which any local account can send
+            client = scope.get("sweep.peer") or scope.get("client")
             address = address_key(client[0]) if client else "unknown"
             wait, who = self.addresses.take(address), f"address {address}"
         if wait <= 0.0:
