@@ -98,7 +98,7 @@ def fetch_atlas(cid: str, out: str | os.PathLike, *, server: str | None = None, 
             for f in todo:
                 target = _local(out, f["key"])
                 try:
-                    r = c.http.get(f"/campaigns/{cid}/zarr/{f['key']}")
+                    r = c.send("GET", f"/campaigns/{cid}/zarr/{f['key']}")  # waits out a 429's Retry-After
                 except httpx.HTTPError as exc:
                     raise ServiceError(f"lost the service while fetching {f['key']}: {exc} (run again to "
                                        f"resume)") from None

@@ -188,18 +188,27 @@ class ServiceClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def request(self, method: str, path: str, **kw) -> Any:
+    def send(self, method: str, path: str, **kw) -> httpx.Response:
+        """The response to one request; a GET or HEAD answered 429 is asked again after its ``Retry-After``
+        (at most ``rate_retries`` times; the response's ``retried`` extension counts them). httpx's own
+        errors propagate."""
         tries = 0
         while True:
-            try:
-                r = self.http.request(method, path, **kw)
-            except httpx.HTTPError as exc:
-                raise ServiceError(f"cannot reach the service at {self.server}: {exc}") from None
+            r = self.http.request(method, path, **kw)
             wait = retry_after(r) if r.status_code == 429 and method.upper() in IDEMPOTENT else None
             if wait is None or tries >= self.rate_retries:
-                break
+                r.extensions["retried"] = tries
+                return r
             tries += 1
             time.sleep(max(wait, 0.1))
+
+    def request(self, method: str, path: str, **kw) -> Any:
+        """The JSON of the response to one request (:meth:`send`), or :class:`ServiceError` in one line."""
+        try:
+            r = self.send(method, path, **kw)
+        except httpx.HTTPError as exc:
+            raise ServiceError(f"cannot reach the service at {self.server}: {exc}") from None
+        tries = r.extensions["retried"]
         if r.status_code >= 400:
             try:
                 problem = r.json()
