@@ -2,6 +2,7 @@
 quiet and under abuse.
 
     python tests/benchmarks/bench_abuse.py [--seconds 20] [--summaries 6] [--streams 100] [--idle 300] [--pin]
+                                           [--pause 0]
 
 One `sweep serve` (embedded cluster, 2 worker processes) on 127.0.0.1 in a temporary state directory,
 two tokens. ``mallory`` first computes a campaign of many (branch, gamma, h) rows (a costly `/summary`).
@@ -10,7 +11,10 @@ probe reads `GET /v1/health` and bob's `GET /v1/campaigns/{id}`
 one after the other for ``--seconds`` (quiet), then for ``--seconds`` more while a separate process,
 as mallory: runs ``--summaries`` concurrent loops of `GET /summary` on her campaign, holds ``--streams``
 event streams open (`Accept: text/event-stream`; re-opened when the server ends one), and holds
-``--idle`` idle TCP connections (re-opened when the server closes one). Everything is bounded: the
+``--idle`` idle TCP connections (re-opened when the server closes one). A summary loop or a stream holder
+that is refused (429: over mallory's request rate, or her stream cap) asks again after ``--pause``
+seconds (default 0: at once, as fast as her core allows; the runs before the request-rate limit paused
+0.2 s after a refused summary and 0.5 s after a refused stream). Everything is bounded: the
 counts above, the two phases, and a 600 s overall limit. Loopback only.
 
 With ``--pin``, the abuser's process runs on one core and everything else (this script and its probe,
@@ -64,14 +68,14 @@ def victim_spec(cells: int = 12) -> dict:
 
 
 def _abuse(port: int, token: str, cid: str, stream_cid: str, summaries: int, streams: int, idle: int,
-           seconds: float, ready, out, core: int | None = None) -> None:
+           seconds: float, ready, out, core: int | None = None, pause: float = 0.0) -> None:
     if core is not None:
         os.sched_setaffinity(0, {core})
 
     async def main():
         deadline = time.monotonic() + seconds
         stats = {"summaries_answered": 0, "summary_status": {}, "streams_opened": 0, "streams_refused": 0,
-                 "idle_closed_by_server": 0, "idle_open_at_end": 0}
+                 "streams_refused_429": 0, "idle_closed_by_server": 0, "idle_open_at_end": 0}
         auth = {"Authorization": f"Bearer {token}"}
 
         async def summary_loop(client: httpx.AsyncClient):
@@ -82,7 +86,7 @@ def _abuse(port: int, token: str, cid: str, stream_cid: str, summaries: int, str
                     if r.status_code == 200:
                         stats["summaries_answered"] += 1
                     else:
-                        await asyncio.sleep(0.2)
+                        await asyncio.sleep(pause)
                 except httpx.HTTPError:
                     await asyncio.sleep(0.2)
 
@@ -101,7 +105,8 @@ def _abuse(port: int, token: str, cid: str, stream_cid: str, summaries: int, str
                     head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), max(deadline - time.monotonic(), .1))
                     if b" 200 " not in head.split(b"\r\n", 1)[0]:
                         stats["streams_refused"] += 1
-                        await asyncio.sleep(0.5)
+                        stats["streams_refused_429"] += b" 429 " in head.split(b"\r\n", 1)[0]
+                        await asyncio.sleep(pause)
                     else:
                         stats["streams_opened"] += 1
                         while time.monotonic() < deadline:  # read (and drop) until the server ends it
@@ -186,6 +191,7 @@ def main() -> None:
     ap.add_argument("--streams", type=int, default=100)
     ap.add_argument("--idle", type=int, default=300)
     ap.add_argument("--pin", action="store_true", help="the abuser on one core, the service and the probe on another")
+    ap.add_argument("--pause", type=float, default=0.0, help="seconds an abuser's loop waits after a refusal")
     args = ap.parse_args()
     if args.summaries + args.streams + args.idle > 2000 or args.seconds > 120:
         raise SystemExit("bounded: at most 2000 connections and 120 s per phase")
@@ -226,7 +232,8 @@ def main() -> None:
             ctx = mp.get_context("spawn")
             ready, out = ctx.Event(), ctx.Queue()
             proc = ctx.Process(target=_abuse, args=(svc.port, mallory, target, stream_cid, args.summaries, args.streams,
-                                                    args.idle, args.seconds + 5, ready, out, abuser_core))
+                                                    args.idle, args.seconds + 5, ready, out, abuser_core,
+                                                    args.pause))
             proc.start()
             if not ready.wait(60):
                 raise RuntimeError("the abuser did not start")

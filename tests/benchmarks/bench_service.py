@@ -145,7 +145,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         state = Path(tmp) / "state"
         token = add_token(state, "bench")
-        svc = Service(state, "--workers", "2")
+        # the load is a hundred pollers' worth from one token: over the per-user request rate it measures
+        # the poll path, not the rate limit (sweep.service.ratelimit), so the limit is raised above it
+        rate = max(100.0, 4 * args.burst / args.interval)
+        svc = Service(state, "--workers", "2", "--rate-limit", f"{rate:g}",
+                      "--rate-burst", str(max(500, 4 * args.burst)))
         svc.start()
         try:
             with svc.client(token) as client:
