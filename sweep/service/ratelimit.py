@@ -8,8 +8,8 @@ the whole seconds until the bucket holds a token again (at least 1), by :class:`
 between the front door (:class:`sweep.service.guard.Guard`) and the application: a refused request meets
 nothing of FastAPI (its routing, validation, dependencies, error middleware and telemetry hooks). The user
 is found the way the service's fast path finds it (the token's hash among the active tokens, re-read only
-when the database changed), so a refused request costs the loop a hash and a dictionary lookup, never a
-route.
+when the database changed): the limiter's own work for a refusal is a hash and a dictionary lookup, never a
+route (uvicorn's protocol around it costs more: ``tests/benchmarks/bench_refusal_cost.py``).
 
 A refusal is sent :data:`REFUSAL_HOLD` seconds after the request (its ``Retry-After`` counted from then):
 an HTTP/1.1 connection carries one request at a time, so a client that asks again at once, on the same
