@@ -260,6 +260,7 @@ def _drained(svc, token: str):
     """Inside, the user's bucket is empty: 3 x BURST requests at once, and the context entered once BURST of
     them were answered 200 (the others are being refused: each refusal waits a second before it is sent)."""
     n = 3 * BURST
+    time.sleep(BURST / RATE)  # the bucket's refill time: full again, whatever an earlier attempt left in it
     with httpx.Client(base_url=svc.url + "/v1", headers={"Authorization": f"Bearer {token}"}, timeout=60,
                       limits=httpx.Limits(max_connections=n)) as c, cf.ThreadPoolExecutor(n) as pool:
         futures = [pool.submit(c.get, "/campaigns") for _ in range(n)]
