@@ -201,7 +201,7 @@ def test_cancel_running_then_resubmit_completes(svc, alice):
     again = alice.post(f"/campaigns/{cid}/resubmit")
     assert again.status_code == 202, again.text
     assert alice.post(f"/campaigns/{cid}/resubmit").status_code == 409  # already requested
-    wait_state(alice, cid, "succeeded", timeout=180)
+    wait_state(alice, cid, "succeeded")
     evs = events(alice, cid)
     resubmitted = next(e["seq"] for e in evs if e["type"] == "resubmit_requested")
     computed = [e["data"]["unit"] for e in evs if e["type"] == "unit" and e["seq"] > resubmitted]

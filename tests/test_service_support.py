@@ -150,7 +150,13 @@ class Service:
             self.proc.wait(timeout=10)
 
 
-def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> dict:
+# The waits below are guards against a hang, never a measure of speed: under a background load of two busy
+# processes the embedded workers (nice 10) took over 120 s for the first tiny campaign of a service in a fresh
+# clone's run (11-77 s in reruns at that load).
+HANG_GUARD = 600.0
+
+
+def wait_state(client: httpx.Client, cid: str, states, timeout: float = HANG_GUARD) -> dict:
     states = {states} if isinstance(states, str) else set(states)
     t0 = time.monotonic()
     seq = 0
@@ -164,7 +170,7 @@ def wait_state(client: httpx.Client, cid: str, states, timeout: float = 120) -> 
     raise AssertionError(f"campaign {cid} not in {states} after {timeout} s (last: {camp['state']})")
 
 
-def wait_units(client: httpx.Client, cid: str, n: int, timeout: float = 120) -> list[dict]:
+def wait_units(client: httpx.Client, cid: str, n: int, timeout: float = HANG_GUARD) -> list[dict]:
     """Wait until ``n`` units of the campaign have committed (its ``unit`` events); returns them."""
     return wait_for(lambda: [e for e in events(client, cid) if e["type"] == "unit"], lambda units: len(units) >= n,
                     timeout, interval=0.1)
