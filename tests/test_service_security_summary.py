@@ -87,7 +87,10 @@ def _health_until(client: httpx.Client, done, n_max: int, proc: psutil.Process) 
 
 def test_first_summary_of_a_big_atlas_does_not_stall_the_loop(tmp_path):
     with unreachable_scheduler() as scheduler:
-        svc = Service(tmp_path / "state", "--scheduler", scheduler, "--max-running", "0")
+        # /health back to back is far over the default request rate (tests/test_service_ratelimit.py tests that
+        # limit): this test measures the event loop, so its one client gets a rate it cannot reach
+        svc = Service(tmp_path / "state", "--scheduler", scheduler, "--max-running", "0",
+                      "--rate-limit", "100000", "--rate-burst", "100000")
         try:
             svc.start(connected=False, timeout=180)
             with svc.client(timeout=300) as c:
