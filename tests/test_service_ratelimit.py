@@ -28,19 +28,20 @@ import pytest
 
 from sweep.service.client import ServiceClient, ServiceError
 from sweep.service.ratelimit import TokenBuckets, address_key
-from tests.test_service_support import Service, add_token, sweep, unreachable_scheduler
+from tests.test_service_support import Service, add_token, sweep, tiny_spec, unreachable_scheduler
 
 RATE, BURST = 5, 10
+MAX_POLLS = 2
 HEADER_TIMEOUT = 2.0
 
 
 @pytest.fixture(scope="module")
 def limited(tmp_path_factory):
     state = tmp_path_factory.mktemp("ratelimit-state")
-    tokens = {u: add_token(state, u) for u in ("alice", "bob", "carol", "dave", "erin")}
+    tokens = {u: add_token(state, u) for u in ("alice", "bob", "carol", "dave", "erin", "frank", "grace", "heidi")}
     with unreachable_scheduler() as dead:
         service = Service(state, "--scheduler", dead, "--rate-limit", str(RATE), "--rate-burst", str(BURST),
-                          "--header-timeout", str(HEADER_TIMEOUT))
+                          "--header-timeout", str(HEADER_TIMEOUT), "--user-max-polls", str(MAX_POLLS))
         service.tokens = tokens
         try:
             service.start(connected=False, timeout=240)
@@ -152,7 +153,8 @@ def test_the_buckets_are_bounded():
 
 
 @pytest.mark.parametrize("option, value", [("--rate-limit", "0"), ("--rate-limit", "nan"), ("--rate-limit", "fast"),
-                                           ("--rate-burst", "0")])
+                                           ("--rate-burst", "0"), ("--user-max-polls", "0"),
+                                           ("--user-max-polls", "many")])
 def test_bad_rate_options_are_one_line_exit_2(tmp_path, option, value):
     r = sweep("serve", "--state", str(tmp_path / "state"), option, value, timeout=120)
     assert r.returncode == 2, (r.returncode, r.stderr)
@@ -302,3 +304,96 @@ def test_the_client_waits_retry_after_for_a_get_and_not_for_a_post(limited):
             assert refused, "the client's POST never met the limit"
     finally:
         relay.close()
+
+
+def _raw_get(port: int, path: str, token: str, then: bytes = b"") -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), timeout=30)
+    s.sendall(f"GET /v1{path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n\r\n".encode()
+              + then)
+    return s
+
+
+def _read_all(s: socket.socket) -> bytes:
+    data = b""
+    with contextlib.suppress(OSError):
+        while chunk := s.recv(65536):
+            data += chunk
+    return data
+
+
+def test_a_refusal_without_a_body_is_the_front_doors_and_closes_a_body_one_keeps_the_connection(limited):
+    """A refused request without a body is answered by the front door's protocol (before the application
+    has a task for it): 429 a second later, then the connection closes, and a request pipelined behind it is
+    never answered; a refused request with a body goes on to the limit's ASGI layer (its body read), and the
+    connection stays open. Either way one request takes one token (the first test: a whole burst passes)."""
+    token = limited.tokens["frank"]
+    with limited.client(token) as c:
+        codes, refused = _until_refused(c)
+        assert codes.count(200) >= BURST, codes  # one token per request, not one per layer
+        _assert_rate_problem(refused)
+        assert refused.headers.get("connection") == "close", refused.headers
+        # a burst on raw sockets (3 x BURST at once, each with a second request pipelined behind it): the
+        # bucket refills during a refusal's hold, so the refusals come from requests sent together
+        def one(_):
+            t0 = time.monotonic()
+            raw = _raw_get(limited.port, "/campaigns", token,
+                           then=b"GET /v1/queue HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            with raw:
+                reply = _read_all(raw)
+            return reply, time.monotonic() - t0
+
+        time.sleep(BURST / RATE)  # a full bucket again
+        with cf.ThreadPoolExecutor(3 * BURST) as pool:
+            replies = list(pool.map(one, range(3 * BURST)))
+        refusals = [(reply, held) for reply, held in replies if reply.startswith(b"HTTP/1.1 429 ")]
+        assert refusals, [reply[:60] for reply, _ in replies]
+        for reply, held in refusals:
+            assert reply.count(b"HTTP/1.1 ") == 1, reply[:400]  # the pipelined request: never answered
+            assert b"retry-after: " in reply.lower() and b"/rate-limit" in reply, reply[:400]
+            assert 0.9 <= held < 60, held  # held a second before it was sent
+        # with a body: the ASGI layer refuses it, on a connection that stays open for the next request
+        for _ in range(5):  # a loaded machine may refill the bucket before the POST: again
+            with _drained(limited, token):
+                r = c.post("/campaigns", json={})  # 429 over the rate, else 422 (an empty spec)
+            if r.status_code == 429:
+                break
+        _assert_rate_problem(r)
+        assert r.headers.get("connection") != "close", r.headers
+
+
+def test_long_polls_are_capped_per_user(limited):
+    """At most --user-max-polls long polls of one user wait at once: one more gets 429 problem+json (a cap,
+    with Retry-After) at once, another user's long poll waits as usual, and once one has ended the user may
+    wait again. A poll without `wait` is never refused by the cap."""
+    tokens = limited.tokens
+    with limited.client(tokens["grace"]) as g:
+        r = g.post("/campaigns", json=tiny_spec(cells=9))
+        assert r.status_code in (201, 202), r.text[:300]
+        cid = r.json()["id"]
+        seq = r.json()["seq"]
+        wait = 6
+        with cf.ThreadPoolExecutor(MAX_POLLS) as pool:
+            holders = [pool.submit(g.get, f"/campaigns/{cid}", params={"wait": wait, "after_seq": seq})
+                       for _ in range(MAX_POLLS)]
+            time.sleep(2)  # both are waiting (nothing happens to a campaign the unreachable scheduler holds)
+            assert not any(f.done() for f in holders), [f.result().status_code for f in holders if f.done()]
+            t0 = time.monotonic()
+            over = g.get(f"/campaigns/{cid}", params={"wait": wait, "after_seq": seq})
+            assert over.status_code == 429 and time.monotonic() - t0 < wait / 2, (over.status_code, over.text)
+            body = over.json()
+            assert body["title"] == "Too many long polls" and f"the cap is {MAX_POLLS}" in body["detail"], body
+            assert int(over.headers["retry-after"]) >= 1
+            assert g.get(f"/campaigns/{cid}").status_code == 200  # no wait: answered
+            with limited.client(tokens["heidi"]) as h:  # another user is not capped by grace's polls
+                assert h.get(f"/campaigns/{cid}", params={"wait": 1}).status_code == 404  # not hers
+                mine = h.post("/campaigns", json=tiny_spec(cells=8)).json()
+                t0 = time.monotonic()
+                r = h.get(f"/campaigns/{mine['id']}", params={"wait": 1, "after_seq": mine["seq"]})
+                assert r.status_code == 200 and time.monotonic() - t0 >= 0.9, r.status_code  # it waited
+                assert h.get("/queue").json()["caps"]["user_max_polls"] == MAX_POLLS
+                h.post(f"/campaigns/{mine['id']}/cancel")
+            assert [f.result().status_code for f in holders] == [200] * MAX_POLLS
+        t0 = time.monotonic()
+        again = g.get(f"/campaigns/{cid}", params={"wait": 1, "after_seq": seq})
+        assert again.status_code == 200 and time.monotonic() - t0 >= 0.9, again.status_code
+        g.post(f"/campaigns/{cid}/cancel")

@@ -97,6 +97,9 @@ def register(subparsers) -> None:
                         f"over it 429 with Retry-After (default {d.rate_limit:g})")
     p.add_argument("--rate-burst", type=int_at_least("--rate-burst", 1), default=d.rate_burst, metavar="N",
                    help=f"requests at once within --rate-limit (the bucket's size; default {d.rate_burst})")
+    p.add_argument("--user-max-polls", type=int_at_least("--user-max-polls", 1), default=d.user_max_polls,
+                   metavar="N", help=f"long polls (`?wait=`) waiting at once per user; one more gets 429 "
+                                     f"(default {d.user_max_polls})")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
     p.add_argument("--log-max-bytes", type=int_at_least("--log-max-bytes", 1024), default=d.log_max_bytes,
@@ -293,7 +296,8 @@ def _serve(args) -> int:
                            tls_cert=Path(args.tls_cert).resolve() if args.tls_cert else None,
                            tls_key=Path(args.tls_key).resolve() if args.tls_key else None,
                            behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes,
-                           rate_limit=args.rate_limit, rate_burst=args.rate_burst)
+                           rate_limit=args.rate_limit, rate_burst=args.rate_burst,
+                           user_max_polls=args.user_max_polls)
     db = _open_db(args)
     try:
         has_tokens = db.has_tokens()
@@ -328,18 +332,21 @@ def _serve(args) -> int:
     # dask client's sockets
     fds = raise_fd_limit()
     max_connections = max(1, min(config.max_connections, fds - 256))
+    app = create_app(config)
+    rate_limited = app.state.rate_limited(app)
     limits = Limits(header_timeout=config.header_timeout, max_header_bytes=config.max_header_bytes,
                     max_request_line=config.max_request_line, max_connections=max_connections,
-                    body_timeout=config.body_timeout, handshake_timeout=config.handshake_timeout)
-    app = create_app(config)
+                    body_timeout=config.body_timeout, handshake_timeout=config.handshake_timeout,
+                    rate_limit=rate_limited)
 
     def open_mode() -> bool:
         return not app.state.db.has_tokens(ever=True)
 
     tls = {"ssl_certfile": os.fspath(config.tls_cert), "ssl_keyfile": os.fspath(config.tls_key)} \
         if config.tls_cert else {}
-    # every request meets the front door's checks, then the request-rate limit, then the application
-    serve(Guard(app.state.rate_limited(app), args.host, args.port, open_mode), limits, host=args.host,
+    # every request meets the front door's checks and the request-rate limit (in the protocol for a request
+    # without a body, else as the ASGI layer after the guard), then the application
+    serve(Guard(rate_limited, args.host, args.port, open_mode), limits, host=args.host,
           port=args.port, workers=1, log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None,
           lifespan="on", access_log=args.access_log, timeout_keep_alive=config.keep_alive_timeout,
           server_header=False, **tls)

@@ -286,6 +286,7 @@ def _preload() -> None:
 def create_app(config: ServiceConfig) -> FastAPI:
     db_holder: dict[str, Any] = {}
     json_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized campaigns
+    long_polls: Counter[str] = Counter()  # long polls (`GET /campaigns/{id}?wait=`) waiting, per user
     summary_cache = BoundedCache(config.cache_max_bytes // 2)  # serialized summary rows, per atlas version
     summary_flights: dict[tuple, asyncio.Future] = {}
     # the summaries run in a process of their own: never in the default pool that the dispatcher's store
@@ -543,16 +544,30 @@ def create_app(config: ServiceConfig) -> FastAPI:
                                                         "for an event after `after_seq`")] = 0,
                            after_seq: Annotated[int | None, Query(ge=0, le=2**62)] = None) -> m.Campaign:
         row = visible(cid, user)
-        deadline = time.monotonic() + wait
-        while wait and row["last_seq"] <= (after_seq if after_seq is not None else row["last_seq"]):
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            # in slices of a second: a token revoked meanwhile (by `sweep serve token revoke`, another process)
-            # ends the wait with a 401, not with the data
-            await dispatcher().wait_change(min(remaining, AUTH_RECHECK_SECONDS))
-            current_user(request)
-            row = visible(cid, user)
+        if not wait or row["last_seq"] > (after_seq if after_seq is not None else row["last_seq"]):
+            return Response(_campaign_json(row), media_type="application/json")
+        # a waiting long poll holds a connection and its slot under the front door's connection cap: one user
+        # may hold at most user_max_polls of them (with the event streams' cap, a bound on what one user holds)
+        if long_polls[user.name] >= config.user_max_polls:
+            raise ProblemError(429, "Too many long polls", f"{user.name} has {long_polls[user.name]} long polls "
+                               f"waiting; the cap is {config.user_max_polls} (let one end, or poll without `wait`)",
+                               kind="cap", headers={"Retry-After": str(config.retry_after)})
+        long_polls[user.name] += 1
+        try:
+            deadline = time.monotonic() + wait
+            while row["last_seq"] <= (after_seq if after_seq is not None else row["last_seq"]):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                # in slices of a second: a token revoked meanwhile (by `sweep serve token revoke`, another
+                # process) ends the wait with a 401, not with the data
+                await dispatcher().wait_change(min(remaining, AUTH_RECHECK_SECONDS))
+                current_user(request)
+                row = visible(cid, user)
+        finally:
+            long_polls[user.name] -= 1
+            if long_polls[user.name] <= 0:
+                del long_polls[user.name]
         return Response(_campaign_json(row), media_type="application/json")
 
     def _campaign_json(row: dict[str, Any]) -> bytes:
@@ -755,7 +770,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         caps = m.Caps(max_running=config.max_running, user_max_queued=config.user_max_queued,
                       user_max_running=config.user_max_running, max_points=config.max_points,
                       max_cells=config.max_cells, max_body_bytes=config.max_body_bytes, max_units=config.max_units,
-                      max_chunk_files=config.max_chunk_files, user_max_streams=config.user_max_streams)
+                      max_chunk_files=config.max_chunk_files, user_max_streams=config.user_max_streams,
+                      user_max_polls=config.user_max_polls)
         return m.Queue(running=[entry(r) for r in running], queued=[entry(r, i) for i, r in enumerate(order)],
                        caps=caps, scheduler_connected=dispatcher().connected)
 

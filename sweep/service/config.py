@@ -37,6 +37,7 @@ class ServiceConfig:
     max_units: int = 100_000  # units of one campaign (each unit is one task and one chunk file per variable)
     max_chunk_files: int = 1_000_000  # chunk files of one campaign's atlas (units x variables)
     user_max_streams: int = 8  # open event streams (SSE) per user
+    user_max_polls: int = 16  # long polls (`GET /campaigns/{id}?wait=`) waiting at once per user
     stream_max_seconds: float = 1800.0  # an event stream is closed after this long (the client reconnects)
     page_max_bytes: int = 1_000_000  # a page of `GET /campaigns` (and of events) stops at about this size
     cache_max_bytes: int = 32_000_000  # the serialized campaigns and summaries kept in memory

@@ -11,7 +11,10 @@
   response, has no limit on the head with httptools, and its ``limit_concurrency`` answers 503 only to
   a connection that sends a request: idle sockets were never closed. A request body must arrive whole
   within ``body_timeout`` seconds of its head (else 408 and a close: uvicorn waits for a slow body
-  forever).
+  forever). With a request-rate limit (``Limits.rate_limit``, :mod:`sweep.service.ratelimit`), a request
+  without a body takes its token as soon as its head is parsed; a refused one is answered 429 after the
+  limit's hold and its connection closed, before uvicorn has made a task or a cycle for it (a request
+  pipelined behind it is never answered).
 - :func:`serve`: uvicorn with that protocol, and a TLS handshake (``--tls-cert``) that must end within
   ``handshake_timeout`` seconds and counts towards ``max_connections`` from the moment the connection
   is accepted (asyncio's own TLS server hands a connection to the HTTP protocol only once its handshake
@@ -59,19 +62,28 @@ class Limits:
 
     def __init__(self, header_timeout: float = 20.0, max_header_bytes: int = 32 * 1024,
                  max_request_line: int = 8 * 1024, max_connections: int = 512, body_timeout: float = 30.0,
-                 handshake_timeout: float = 10.0):
+                 handshake_timeout: float = 10.0, rate_limit: Any = None):
         self.header_timeout, self.body_timeout, self.handshake_timeout = header_timeout, body_timeout, \
             handshake_timeout
         self.max_header_bytes = max_header_bytes
         self.max_request_line = max_request_line
         self.max_connections = max_connections
+        # a sweep.service.ratelimit.RateLimit whose refusals of requests without a body are sent by the protocol
+        self.rate_limit = rate_limit
 
 
 def _raw_response(status: int, reason: str, detail: str) -> bytes:
     body = json.dumps({"type": f"https://sweep.invalid/problems/{reason.lower().replace(' ', '-')}",
                        "title": reason, "status": status, "detail": detail}).encode()
+    return _raw_problem(status, reason, body)
+
+
+def _raw_problem(status: int, reason: str, body: bytes, extra: bytes = b"") -> bytes:
     return (f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/problem+json\r\n"
-            f"content-length: {len(body)}\r\nconnection: close\r\n\r\n").encode() + body
+            f"content-length: {len(body)}\r\n").encode() + extra + b"connection: close\r\n\r\n" + body
+
+
+_HELD = (429, "Too Many Requests", "")  # a request refused by the rate limit, its 429 on hold
 
 
 class _Door:
@@ -154,8 +166,11 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
     what :func:`serve` shares with the TLS handshakes)."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
+    from sweep.service.ratelimit import ADMITTED
+
     door = _Door(limits)
     waiting = door.waiting  # connections waiting for a request head, oldest first
+    rate_limit = limits.rate_limit
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer = None
@@ -243,6 +258,8 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
                 return
             if self._too_big is None and self._head_timer is not None:  # still in the head: too long already?
                 self._too_big = self._over(len(getattr(self, "url", b"")), self._head_bytes)
+            if self._too_big is _HELD:
+                return
             if self._too_big is not None:
                 self._refuse(*self._too_big)
             elif self._in_body and self._body_timer is None:
@@ -258,16 +275,49 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             return None
 
         def on_headers_complete(self) -> None:
+            if self._too_big is _HELD:  # a request pipelined behind a refused one: the connection closes
+                return
             self._head_done()
             # a head that arrived in one read: measured here (the request never reaches the application)
             head = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
             self._too_big = self._over(len(self.url), head)
+            if self._too_big is None and rate_limit is not None and self._rate_refused():
+                return
             if self._too_big is None:
                 self._in_body = True  # until on_message_complete (in this read, for a request without a body)
                 # the socket's peer, which uvicorn's proxy-headers middleware leaves alone (it rewrites
                 # `client` from an X-Forwarded-For that any local account can send): the rate limit's address
                 self.scope["sweep.peer"] = self.client
                 super().on_headers_complete()
+
+        def _rate_refused(self) -> bool:
+            """Take the request's token from the rate limit here, before a task exists; True if it is refused
+            (its 429 then goes out after the limit's hold, and the connection closes). A request with a body,
+            or pipelined behind one in progress, is left to the limit's ASGI layer (a close with its body
+            unread could reset the connection before the client reads the 429)."""
+            auth = None
+            for k, v in self.headers:
+                if k == b"content-length" and v.strip() not in (b"", b"0") or k == b"transfer-encoding":
+                    return False
+                if k == b"authorization" and auth is None:
+                    auth = v.decode("latin-1")
+            if self.cycle is not None and not self.cycle.response_complete:
+                return False
+            refused = rate_limit.check(auth, self.client, self.url.split(b"?", 1)[0].decode("latin-1"))
+            self.scope[ADMITTED] = True
+            if refused is None:
+                return False
+            self._too_big = _HELD
+            self.transport.pause_reading()
+            retry, body = refused
+            self.loop.call_later(rate_limit.hold, self._send_held, _raw_problem(
+                429, "Too Many Requests", body, b"retry-after: %d\r\n" % retry))
+            return True
+
+        def _send_held(self, response: bytes) -> None:
+            if not self.transport.is_closing():
+                self.transport.write(response)
+                self.transport.close()
 
         def on_body(self, body: bytes) -> None:
             if self._too_big is None:

@@ -94,6 +94,7 @@ class Caps(BaseModel):
     max_units: int
     max_chunk_files: int
     user_max_streams: int
+    user_max_polls: int
 
 
 class Queue(BaseModel):

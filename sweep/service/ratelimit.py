@@ -4,12 +4,17 @@ Every HTTP request (an event-stream open and a long poll included: each is one r
 a bucket: the bucket of the user of its bearer token when the token is valid, else the bucket of the
 client's address. A bucket holds at most ``burst`` tokens and refills at ``rate`` tokens a second; a request
 that finds it empty is answered 429 (problem+json, as every error of the service) with a ``Retry-After`` of
-the whole seconds until the bucket holds a token again (at least 1), by :class:`RateLimit`, the ASGI layer
-between the front door (:class:`sweep.service.guard.Guard`) and the application: a refused request meets
-nothing of FastAPI (its routing, validation, dependencies, error middleware and telemetry hooks). The user
-is found the way the service's fast path finds it (the token's hash among the active tokens, re-read only
-when the database changed): the limiter's own work for a refusal is a hash and a dictionary lookup, never a
-route (uvicorn's protocol around it costs more: ``tests/benchmarks/bench_refusal_cost.py``).
+the whole seconds until the bucket holds a token again (at least 1). :meth:`RateLimit.check` takes the token;
+a request without a body is checked, and refused, by the front door's HTTP protocol
+(:func:`sweep.service.guard.guarded_protocol`) as soon as its head is parsed, before uvicorn makes a task
+for it (the 429 then closes the connection; measured in ``tests/benchmarks/bench_refusal_cost.py``); a
+request with a body (whose refusal must not close the connection before the body is read) is checked by
+:class:`RateLimit` as the ASGI layer between the front door (:class:`sweep.service.guard.Guard`) and the
+application, which skips a request the protocol has admitted (``scope["sweep.admitted"]``): one token per
+request either way, and a refused request meets nothing of FastAPI (its routing, validation,
+dependencies, error middleware and telemetry hooks). The user is found the way the service's fast path
+finds it (the token's hash among the active tokens, re-read only when the database changed): the
+limiter's own work for a refusal is a hash and a dictionary lookup, never a route.
 
 A refusal is sent :data:`REFUSAL_HOLD` seconds after the request (its ``Retry-After`` counted from then):
 an HTTP/1.1 connection carries one request at a time, so a client that asks again at once, on the same
@@ -45,10 +50,11 @@ from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from typing import Any
 
-__all__ = ["TokenBuckets", "RateLimit", "address_key", "MAX_BUCKETS", "REFUSAL_HOLD"]
+__all__ = ["TokenBuckets", "RateLimit", "address_key", "MAX_BUCKETS", "REFUSAL_HOLD", "ADMITTED"]
 
 MAX_BUCKETS = 4096  # buckets of each kind (users, addresses) kept at most
 REFUSAL_HOLD = 1.0  # seconds a refused request waits for its 429
+ADMITTED = "sweep.admitted"  # in a request's scope: the front door's protocol took its token
 
 
 class TokenBuckets:
@@ -120,8 +126,31 @@ class RateLimit:
         self.addresses = TokenBuckets(rate, burst, max_keys, clock)
         self.rate, self.burst = rate, burst
 
+    def check(self, authorization: str | None, peer: tuple | None, path: str = "") -> tuple[int, bytes] | None:
+        """Take a token for one request: None if it may go, else (Retry-After seconds, the 429's body).
+
+        ``peer`` is the socket's peer (host, port); the request counts against its user when
+        ``authorization`` is a valid token, else against the peer's address (:func:`address_key`). The
+        Retry-After is counted from the end of the refusal's hold."""
+        try:
+            user = self.identify(authorization)
+        except Exception:  # the database not open yet (start-up), or gone: count it by address
+            user = None
+        if user is not None:
+            wait, who = self.users.take(user), f"user {user}"
+        else:
+            address = address_key(peer[0]) if peer else "unknown"
+            wait, who = self.addresses.take(address), f"address {address}"
+        if wait <= 0.0:
+            return None
+        retry = max(1, math.ceil(wait - self.hold))
+        detail = (f"{who[:120]} is over the request rate of {self.rate:g} a second (bursts of {self.burst}); "
+                  f"retry after {retry} s")
+        return retry, json.dumps({"type": "https://sweep.invalid/problems/rate-limit", "title": "Too many requests",
+                                  "status": 429, "detail": detail, "instance": path[:200]}).encode()
+
     async def __call__(self, scope: dict[str, Any], receive, send) -> None:
-        if scope["type"] != "http":
+        if scope["type"] != "http" or scope.get(ADMITTED):  # the front door's protocol took its token already
             await self.app(scope, receive, send)
             return
         auth = None
@@ -129,27 +158,14 @@ class RateLimit:
             if k == b"authorization":
                 auth = v.decode("latin-1")
                 break
-        try:
-            user = self.identify(auth)
-        except Exception:  # the database not open yet (start-up), or gone: count it by address
-            user = None
-        if user is not None:
-            wait, who = self.users.take(user), f"user {user}"
-        else:
-            # the socket's peer (sweep.service.guard), not `client`: uvicorn takes that from X-Forwarded-For
-            # on a connection from 127.0.0.1, which any local account can send
-            client = scope.get("sweep.peer") or scope.get("client")
-            address = address_key(client[0]) if client else "unknown"
-            wait, who = self.addresses.take(address), f"address {address}"
-        if wait <= 0.0:
+        # the socket's peer (sweep.service.guard), not `client`: uvicorn takes that from X-Forwarded-For on a
+        # connection from 127.0.0.1, which any local account can send
+        refused = self.check(auth, scope.get("sweep.peer") or scope.get("client"), scope.get("path", ""))
+        if refused is None:
             await self.app(scope, receive, send)
             return
         await asyncio.sleep(self.hold)
-        retry = max(1, math.ceil(wait - self.hold))
-        detail = (f"{who[:120]} is over the request rate of {self.rate:g} a second (bursts of {self.burst}); "
-                  f"retry after {retry} s")
-        body = json.dumps({"type": "https://sweep.invalid/problems/rate-limit", "title": "Too many requests",
-                           "status": 429, "detail": detail, "instance": scope.get("path", "")[:200]}).encode()
+        retry, body = refused
         await send({"type": "http.response.start", "status": 429,
                     "headers": [(b"content-type", b"application/problem+json"),
                                 (b"content-length", b"%d" % len(body)), (b"retry-after", b"%d" % retry)]})
