@@ -132,19 +132,21 @@ def test_same_spec_from_two_users_runs_once(svc, alice, bob):
     first = alice.post("/campaigns", json=spec)
     assert first.status_code == 201, first.text
     cid = first.json()["id"]
+    # another user's identical spec is a campaign of its own, not a 409 naming alice's (docs/service.md)
     second = bob.post("/campaigns", json=spec)
-    if second.status_code == 409:  # the first is still active: refused, naming it
-        assert second.headers["content-type"].startswith("application/problem+json")
-        assert second.json()["campaign_id"] == cid and cid in second.json()["detail"]
-    wait_state(alice, cid, "succeeded")
-    if second.status_code == 409:
-        second = bob.post("/campaigns", json=spec)
     assert second.status_code == 201, second.text
-    again = wait_state(bob, second.json()["id"], "succeeded")
-    assert again["spec_hash"] == first.json()["spec_hash"]
-    units_computed = [e for e in events(bob, again["id"]) if e["type"] == "unit"]
-    assert units_computed == []  # the atlas was complete: nothing computed twice
-    assert len([e for e in events(alice, cid) if e["type"] == "unit"]) == again["progress"]["units_total"]
+    a = wait_state(alice, cid, "succeeded")
+    b = wait_state(bob, second.json()["id"], "succeeded")
+    assert a["spec_hash"] == b["spec_hash"] == first.json()["spec_hash"]
+    total = a["progress"]["units_total"]
+    assert b["progress"]["units_total"] == total and a["progress"]["units_done"] == b["progress"]["units_done"] == total
+    # one atlas, one writer: the two never run at once, so the one that started first computed every unit and
+    # the other none. Which one is not fixed: alice's waits when another test left a campaign of hers running
+    # (--user-max-running 1; seen in a shuffled run, where bob's then computed the atlas)
+    ua = [e["data"]["unit"] for e in events(alice, cid) if e["type"] == "unit"]
+    ub = [e["data"]["unit"] for e in events(bob, b["id"]) if e["type"] == "unit"]
+    assert sorted([len(ua), len(ub)]) == [0, total], (ua, ub)
+    assert len(set(ua) | set(ub)) == total  # nothing computed twice
 
 
 def test_idempotency_key_makes_one_campaign(svc, alice, root):
