@@ -28,7 +28,7 @@ import pytest
 
 from sweep.service.client import ServiceClient, ServiceError
 from sweep.service.ratelimit import TokenBuckets, address_key
-from tests.test_service_support import Service, add_token, sweep, tiny_spec, unreachable_scheduler
+from tests.test_service_support import Service, add_token, raw_socket, read_all, sweep, tiny_spec, unreachable_scheduler
 
 RATE, BURST = 5, 10
 MAX_POLLS = 2
@@ -306,21 +306,6 @@ def test_the_client_waits_retry_after_for_a_get_and_not_for_a_post(limited):
         relay.close()
 
 
-def _raw_get(port: int, path: str, token: str, then: bytes = b"") -> socket.socket:
-    s = socket.create_connection(("127.0.0.1", port), timeout=30)
-    s.sendall(f"GET /v1{path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n\r\n".encode()
-              + then)
-    return s
-
-
-def _read_all(s: socket.socket) -> bytes:
-    data = b""
-    with contextlib.suppress(OSError):
-        while chunk := s.recv(65536):
-            data += chunk
-    return data
-
-
 def test_a_refusal_without_a_body_is_the_front_doors_and_closes_a_body_one_keeps_the_connection(limited):
     """A refused request without a body is answered by the front door's protocol (before the application
     has a task for it): 429 a second later, then the connection closes, and a request pipelined behind it is
@@ -336,10 +321,10 @@ def test_a_refusal_without_a_body_is_the_front_doors_and_closes_a_body_one_keeps
         # bucket refills during a refusal's hold, so the refusals come from requests sent together
         def one(_):
             t0 = time.monotonic()
-            raw = _raw_get(limited.port, "/campaigns", token,
-                           then=b"GET /v1/queue HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-            with raw:
-                reply = _read_all(raw)
+            head = (f"GET /v1/campaigns HTTP/1.1\r\nHost: 127.0.0.1:{limited.port}\r\n"
+                    f"Authorization: Bearer {token}\r\n\r\n")
+            with raw_socket(limited.port, head.encode() + b"GET /v1/queue HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n") as raw:
+                reply = read_all(raw)
             return reply, time.monotonic() - t0
 
         time.sleep(BURST / RATE)  # a full bucket again

@@ -8,7 +8,6 @@ over real sockets; every probe is bounded in count and time.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import ipaddress
 import json
@@ -29,6 +28,8 @@ from tests.test_service_support import (
     Service,
     add_token,
     child_env,
+    raw_socket,
+    read_all,
     stop_process,
     sweep,
     tiny_spec,
@@ -54,21 +55,6 @@ def open_svc(tmp_path_factory):
         yield svc
     finally:
         svc.stop()
-
-
-def _raw(port: int, data: bytes = b"", timeout: float = 30) -> socket.socket:
-    s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
-    if data:
-        s.sendall(data)
-    return s
-
-
-def _read_all(s: socket.socket) -> bytes:
-    out = b""
-    with contextlib.suppress(ConnectionResetError):
-        while chunk := s.recv(65536):
-            out += chunk
-    return out
 
 
 # ---------------------------------------------------------------- item 1: the cluster and the state files
@@ -131,7 +117,7 @@ def test_token_add_makes_a_private_database(tmp_path):
 
 # ---------------------------------------------------------------- item 2: the front door
 def test_idle_connection_is_closed(open_svc):
-    s = _raw(open_svc.port)
+    s = raw_socket(open_svc.port)
     t0 = time.monotonic()
     try:
         assert s.recv(1024) == b""  # closed by the server (a socket timeout of 30 s raises instead)
@@ -141,9 +127,9 @@ def test_idle_connection_is_closed(open_svc):
 
 
 def test_half_sent_head_gets_408(open_svc):
-    s = _raw(open_svc.port, b"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+    s = raw_socket(open_svc.port, b"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
     try:
-        reply = _read_all(s)
+        reply = read_all(s)
     finally:
         s.close()
     assert reply.startswith(b"HTTP/1.1 408"), reply[:200]
@@ -151,16 +137,16 @@ def test_half_sent_head_gets_408(open_svc):
 
 def test_oversize_head_and_request_line(open_svc):
     big = b"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nX-Big: %s\r\n\r\n" % (open_svc.port, b"a" * 200_000)
-    s = _raw(open_svc.port, big)
+    s = raw_socket(open_svc.port, big)
     try:
-        reply = _read_all(s)
+        reply = read_all(s)
     finally:
         s.close()
     assert reply.startswith(b"HTTP/1.1 431"), reply[:200]
     long_line = b"GET /v1/health?x=%s HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n" % (b"a" * 16_000)
-    s = _raw(open_svc.port, long_line)
+    s = raw_socket(open_svc.port, long_line)
     try:
-        reply = _read_all(s)
+        reply = read_all(s)
     finally:
         s.close()
     assert reply.startswith(b"HTTP/1.1 414"), reply[:200]
@@ -174,7 +160,7 @@ def _established(pid: int, port: int) -> int:
 
 
 def test_connection_cap_closes_idle_connections(open_svc):
-    socks = [_raw(open_svc.port) for _ in range(MAX_CONNECTIONS + 30)]
+    socks = [raw_socket(open_svc.port) for _ in range(MAX_CONNECTIONS + 30)]
     try:
         # a new client still gets in (the longest idle connections make room), and the service never holds
         # more than the cap (plus the one being answered)

@@ -9,6 +9,7 @@ import contextlib
 import copy
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -269,3 +270,20 @@ class DaskProcesses:
         for proc in self.procs:
             stop_process(proc, timeout=10)
         self.reservation.close()
+
+
+def raw_socket(port: int, data: bytes = b"", timeout: float = 30) -> socket.socket:
+    """A TCP connection to 127.0.0.1:``port`` that has sent ``data`` (raw bytes: the front door's tests)."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+    if data:
+        s.sendall(data)
+    return s
+
+
+def read_all(s: socket.socket) -> bytes:
+    """Everything ``s`` receives until the service closes it (a reset ends it too)."""
+    out = b""
+    with contextlib.suppress(ConnectionResetError):
+        while chunk := s.recv(65536):
+            out += chunk
+    return out
