@@ -99,6 +99,27 @@ def lines() -> dict[str, str]:
     return out
 
 
+def margins() -> dict[str, str]:
+    """How far the stable driven points lie from Re lambda = -Gamma (docs/spectra.md, the exclusion sketch):
+    u = max Re lambda + Gamma over the stable points (max Re lambda < 0) of the c1 = 0.3, 0.5, 0.7, 0.9 lines,
+    both branches, (Gamma, h) = (0.04, 0.05), on the Fig. 5 omega grid, 50 cells. u = 0 (to 1e-12) means every
+    sigma of B A is real and above Gamma^2."""
+    from workers import status as st
+    from workers.states import solve_line
+
+    u = []
+    for c1 in (0.3, 0.5, 0.7, 0.9):
+        for b in (1, -1):
+            r = solve_line(OMEGA, c1, 0.05, 0.04, b, cells=CELLS, with_mode=False).arrays
+            m = r["max_re_lambda"][r["status"] == st.OK]
+            u.append(m[m < 0] + 0.04)
+    u = np.concatenate(u)
+    return {"margin_stable_points": str(u.size),
+            "margin_exact_fraction": f"{float(np.mean(u <= 1e-12)):.0%}",
+            "margin_below_milli_fraction": f"{float(np.mean(u < 1e-3)):.0%}",
+            "margin_median": sig(float(np.median(u)), 2)}
+
+
 def quick() -> dict[str, str]:
     """The README's ``examples/quick.toml`` atlas, unit by unit in this process (the values an atlas holds)."""
     import xarray as xr
@@ -166,7 +187,7 @@ def atlas(directory: Path) -> dict[str, str]:
     return out
 
 
-GROUPS = {"closed": closed, "points": points, "lines": lines, "quick": quick}
+GROUPS = {"closed": closed, "points": points, "lines": lines, "margins": margins, "quick": quick}
 
 
 def compute(atlases: Path | None = None, groups=None) -> dict[str, dict[str, str]]:

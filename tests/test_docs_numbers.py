@@ -42,7 +42,7 @@ def test_every_marked_number_is_the_recorded_one():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("group", ["closed", "points", "lines", "quick"])
+@pytest.mark.parametrize("group", ["closed", "points", "lines", "margins", "quick"])
 def test_the_recorded_numbers_are_recomputed(group):
     new = _numbers_module().compute(groups=[group])[group]
     assert new == NUMBERS[group]
