@@ -28,6 +28,7 @@ from tests.test_service_support import (
     add_token,
     child_env,
     events,
+    hammered,
     tiny_spec,
     wait_for,
     wait_state,
@@ -462,3 +463,81 @@ def test_boundaries_are_traced_on_the_service_engine_as_sweep_boundaries_traces_
     assert drawn == table
     key = next(f["key"] for f in c.get(f"/campaigns/{cid}/zarr").json()["files"] if f["key"].startswith("boundaries/"))
     assert "no-cache" in c.get(f"/campaigns/{cid}/zarr/{key}").headers["cache-control"]  # a retrace rewrites it
+
+
+LIMITED_READER = """
+import base64, logging, os, pickle, sys
+import sweep
+waits = []
+class Count(logging.Handler):
+    def emit(self, record):
+        waits.append(record.getMessage())
+logging.getLogger("sweep.service.atlas_http").addHandler(Count())
+logging.getLogger("sweep.service.atlas_http").setLevel(logging.INFO)
+url, cid, token = sys.argv[1], sys.argv[2], os.environ["READER_TOKEN"]
+open(sys.argv[3], "w").close()  # the parent starts the hammer now
+import time
+while not os.path.exists(sys.argv[4]):  # and says when the bucket is empty
+    time.sleep(0.05)
+if sys.argv[5] == "plain":  # what a user without the middleware gets
+    import xarray as xr
+    try:
+        xr.open_zarr(url + "/v1/campaigns/" + cid + "/zarr",
+                     storage_options={"headers": {"Authorization": "Bearer " + token}}).load()
+        sys.stdout.write("read")
+    except Exception as exc:
+        sys.stdout.write("failed: " + type(exc).__name__ + ": " + str(exc)[:300])
+    sys.exit(0)
+ds = sweep.open_atlas(cid, server=url, token=token).load()
+sys.stdout.write(base64.b64encode(pickle.dumps((ds, waits))).decode())
+"""
+
+
+@pytest.fixture(scope="module")
+def limited(tmp_path_factory):
+    """A service with a low request rate (five a second, a burst of five)."""
+    state = tmp_path_factory.mktemp("atlas-http-limited")
+    service = Service(state, "--workers", "1", "--rate-limit", "5", "--rate-burst", "5")
+    service.alice = add_token(state, "alice")
+    try:
+        service.start(timeout=300)
+        yield service
+    finally:
+        service.stop()
+
+
+def _read_hammered(svc, cid: str, tmp_path: Path, how: str) -> str:
+    """A lazy read in a second process while 24 other clients keep alice's request bucket empty for 8 s."""
+    ready, go = tmp_path / f"{how}.ready", tmp_path / f"{how}.go"
+    env = child_env(READER_TOKEN=svc.alice, PYTHONPATH=os.getcwd())
+    proc = subprocess.Popen([sys.executable, "-c", LIMITED_READER, svc.url, cid, os.fspath(ready), os.fspath(go),
+                             how], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(ready.exists, bool, timeout=300, interval=0.05)
+        with hammered(svc, svc.alice, seconds=8) as refused:
+            wait_for(lambda: sum(refused), bool, timeout=60, interval=0.05)  # the bucket is empty
+            go.touch()
+            out, err = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    return out
+
+
+def test_a_lazy_read_waits_out_the_rate_limit(limited, tmp_path):
+    """`sweep.open_atlas(ID, server=)` (what `sweep open` runs) meets 429s while other clients drain its
+    user's bucket (24 connections, about 24 requests a second, against 5), waits their Retry-After (fsspec's
+    aiohttp session with :func:`sweep.service.atlas_http.wait_out_429`) and reads the atlas on disk exactly;
+    the same read through plain ``xr.open_zarr`` at the same moment fails with the 429 (the control: the
+    hammer is effective)."""
+    c = limited.client(limited.alice)
+    cid = submit(c, tiny_spec(cells=11))
+    wait_state(c, cid, ["succeeded"], timeout=600)
+    path = c.get(f"/campaigns/{cid}/atlas").json()["path"]
+    files = c.get(f"/campaigns/{cid}/zarr").json()["files"]
+    assert len(files) > 20, "more files than the bucket holds"
+    plain = _read_hammered(limited, cid, tmp_path, "plain")
+    assert plain.startswith("failed:") and "429" in plain, plain
+    ds, waits = pickle.loads(base64.b64decode(_read_hammered(limited, cid, tmp_path, "sweep")))
+    assert waits and all("429 for GET /v1/campaigns/" in w for w in waits), waits
+    xr.testing.assert_identical(ds, disk_read(path))

@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -287,3 +288,37 @@ def read_all(s: socket.socket) -> bytes:
         while chunk := s.recv(65536):
             out += chunk
     return out
+
+
+@contextlib.contextmanager
+def hammered(service, token: str, *, until=None, seconds: float = 60.0, connections: int = 24):
+    """Keep a user's request bucket empty until ``until()`` holds (checked every 50 ms) or ``seconds`` have
+    passed: ``connections`` clients ask ``/health`` with the user's token as fast as the service answers. A
+    refusal is held a second, so the hammer asks about ``connections`` times a second: keep that well above
+    the service's ``--rate-limit``, and another client of the user then mostly finds the bucket empty.
+    Yields the hammer's refusals per connection."""
+    stop = threading.Event()
+    refused = [0] * connections
+
+    def hammer(k: int) -> None:
+        with httpx.Client(base_url=service.url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as h:
+            while not stop.is_set():
+                with contextlib.suppress(httpx.HTTPError):
+                    refused[k] += h.get("/v1/health").status_code == 429
+
+    def watch() -> None:
+        t0 = time.monotonic()
+        while not stop.is_set() and time.monotonic() - t0 < seconds and not (until is not None and until()):
+            time.sleep(0.05)
+        stop.set()
+
+    threads = [threading.Thread(target=hammer, args=(k,), daemon=True) for k in range(connections)]
+    threads.append(threading.Thread(target=watch, daemon=True))
+    for t in threads:
+        t.start()
+    try:
+        yield refused
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=60)

@@ -1,7 +1,11 @@
 """A campaign's atlas read from another machine: opened lazily over HTTP, or copied to a local zarr store.
 
 :func:`open_remote_atlas` is ``xarray.open_zarr`` on ``{server}/v1/campaigns/{id}/zarr`` with the bearer
-token in the request headers (fsspec's HTTP file system; chunks are fetched when they are computed on).
+token in the request headers (fsspec's HTTP file system; chunks are fetched when they are computed on); a
+GET or HEAD the service answers 429 (its request-rate limit) is asked again after the response's
+``Retry-After`` (:func:`wait_out_429`, a middleware of fsspec's aiohttp session, for up to
+:data:`MAX_READ_WAIT` seconds per request), so a computation that fetches many chunks at once slows down to
+the user's request rate instead of failing.
 :func:`fetch_atlas` copies the store key by key from its manifest (``GET .../zarr``): every file is checked
 against the response's ``ETag`` (the SHA-256 of the server's file) and, for a finished campaign, the
 manifest's SHA-256 as it arrives (a file of a running campaign may have changed since the manifest: the
@@ -12,17 +16,28 @@ right digest are skipped, metadata is written last). Behind ``sweep open ID`` an
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
+import logging
 import os
 import re
+import time
 from pathlib import Path
 from typing import Any
 
 from sweep.errors import InputError
-from sweep.service.client import ServiceClient, ServiceError, resolve_server, resolve_token
+from sweep.service.client import (
+    IDEMPOTENT,
+    ServiceClient,
+    ServiceError,
+    resolve_server,
+    resolve_token,
+    retry_after,
+)
 
-__all__ = ["atlas_url", "open_remote_atlas", "fetch_atlas", "FetchResult"]
+__all__ = ["atlas_url", "open_remote_atlas", "fetch_atlas", "FetchResult", "wait_out_429"]
 
+log = logging.getLogger(__name__)
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,254}$")
 _ID = re.compile(r"^[A-Za-z0-9_\-]{1,100}$")
 
@@ -37,6 +52,30 @@ def _check_id(cid: str) -> str:
     return cid
 
 
+MAX_READ_WAIT = 300.0  # seconds one request of a lazy read may spend waiting out 429s before it fails
+
+
+async def wait_out_429(request, handler):
+    """aiohttp client middleware: a GET or HEAD answered 429 with a ``Retry-After`` the client accepts
+    (:func:`sweep.service.client.retry_after`: at most a minute) is sent again after it, for as long as the
+    request has waited less than :data:`MAX_READ_WAIT` in all; any other response, or the 429 past that, is
+    returned as it is (fsspec then raises it). A lazy read is a bulk read of many chunks, each one request:
+    unlike the CLI's one-off requests (at most ``RATE_RETRIES`` waits), it is bounded by time, not by count,
+    so chunks that queue behind each other for the user's bucket do not fail the read. Each wait is logged
+    (INFO, this module's logger)."""
+    start = time.monotonic()
+    response = await handler(request)
+    while response.status == 429 and request.method.upper() in IDEMPOTENT:
+        wait = retry_after(response)
+        if wait is None or time.monotonic() - start + wait > MAX_READ_WAIT:
+            break
+        response.release()
+        log.info("429 for %s %s: asked again after its Retry-After of %g s", request.method, request.url.path, wait)
+        await asyncio.sleep(max(wait, 0.1))
+        response = await handler(request)
+    return response
+
+
 def open_remote_atlas(cid: str, *, server: str | None = None, token: str | None = None,
                       token_file: str | None = None):
     """The atlas of campaign ``cid`` on ``server`` as a lazy xarray Dataset (also while the campaign runs)."""
@@ -48,7 +87,8 @@ def open_remote_atlas(cid: str, *, server: str | None = None, token: str | None 
     with ServiceClient(server, token) as c:  # a clear error (404, 401) before zarr's own
         c.request("GET", f"/campaigns/{cid}")
     headers = {"Authorization": f"Bearer {token}"} if token else {}
-    return xr.open_zarr(url, storage_options={"headers": headers}, consolidated=True)
+    options = {"headers": headers, "client_kwargs": {"middlewares": (wait_out_429,)}}
+    return xr.open_zarr(url, storage_options=options, consolidated=True)
 
 
 class FetchResult(dict):
