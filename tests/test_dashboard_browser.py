@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from tests.test_service_support import Service, add_token, tiny_spec, wait_state, wait_units
+from tests.test_service_support import Service, add_token, hammered, tiny_spec, wait_for, wait_state, wait_units
 from workers import closed_forms as cf
 from workers import status as st
 
@@ -344,3 +344,61 @@ def test_traced_boundaries_are_drawn_as_the_boundaries_table_with_the_styles_of_
         for flag, selector in (("type_change", "circle.codim2-type_change"), ("band_edge", "rect.codim2-band_edge")):
             assert pg.locator(selector).count() == int((table.flag.values == wb.FLAGS[flag]).sum()), flag
         assert not pg.errors, pg.errors
+
+
+@pytest.fixture(scope="module")
+def limited(tmp_path_factory):
+    """A service with a low request rate (four a second, a burst of four): the page meets its 429s while
+    the hammer's 24 connections ask about 24 times a second."""
+    state = tmp_path_factory.mktemp("dashboard-limited")
+    service = Service(state, "--workers", "1", "--rate-limit", "4", "--rate-burst", "4")
+    service.alice = add_token(state, "alice")
+    try:
+        service.start(timeout=300)
+        yield service
+    finally:
+        service.stop()
+
+
+@pytest.mark.timeout(1800)  # a service of its own and a campaign: on a loaded 2-core machine more than 600 s
+def test_the_page_waits_out_the_rate_limit(browser, limited, tmp_path):
+    """The page meets 429s while other clients drain its user's bucket (during the login and while a campaign
+    is opened, each time until the page has been refused once): the GETs and the event streams wait the
+    Retry-After (counted in body[data-rate-waits]) and the page ends as it would without them (the list,
+    the campaign at 100 %, one cell per point), with no error on the page."""
+    c = limited.client(limited.alice)
+    cid = c.post("/campaigns", json=tiny_spec(cells=9)).json()["id"]
+    wait_state(c, cid, ["succeeded"], timeout=900)
+    ds = atlas_of(c, cid)
+    context = browser.new_context(viewport={"width": 1300, "height": 1000})
+    pg = context.new_page()
+    pg.errors, pg.out = [], tmp_path
+    pg.on("pageerror", lambda e: pg.errors.append(str(e)))
+    pg.set_default_timeout(120_000)
+    refused = []
+    pg.on("response", lambda r: refused.append(r.url) if r.status == 429 else None)
+    try:
+        with shots(pg):
+            pg.goto(f"{limited.url}/ui")
+            # the hammer stops at the page's first 429 of each phase, so that the page's retries then succeed
+            with hammered(limited, limited.alice, until=lambda: len(refused) >= 1) as hammer:
+                wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)  # the bucket is empty now
+                pg.fill("#token", limited.alice)
+                pg.click("#login-form button")
+                pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"][data-state="succeeded"]')
+            waits_list = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
+            before = len(refused)
+            with hammered(limited, limited.alice, until=lambda: len(refused) > before) as hammer:
+                wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)
+                pg.click(f'#campaigns tr[data-id="{cid}"] a')
+                wait_done(pg, cid)
+                pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {ds.status.size}")
+            waits = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
+            page_429 = [u for u in refused if "/v1/" in u]
+            assert waits_list >= 1 and waits > waits_list, (waits_list, waits, page_429)
+            assert len(page_429) == waits, (waits, page_429)  # every 429 the page met was waited out
+            assert pg.locator("#summary tbody tr").count() == ds.sizes["branch"]
+            assert pg.inner_text("#rate-line") == ""
+            assert not pg.errors, pg.errors
+    finally:
+        context.close()

@@ -8,12 +8,39 @@ let view = { name: null, timer: null, stream: null, cid: null, heatmapTimer: nul
 
 function token() { return sessionStorage.getItem(TOKEN_KEY); }
 
+// A GET answered 429 (the service's request-rate limit, or a per-user cap on streams and long polls) is asked
+// again after its Retry-After, at most RATE_RETRIES times and only for a Retry-After of at most
+// MAX_RETRY_AFTER seconds (the rule of the CLI's client, sweep.service.client); a POST, PATCH or DELETE never
+// is (the 429 is shown). Each wait is counted in <body data-rate-waits> and named in the status line.
+const RATE_RETRIES = 5, MAX_RETRY_AFTER = 60;
+
+function retryAfter(r) {
+  if (r.status !== 429) return null;
+  const s = Number(r.headers.get("Retry-After"));
+  return r.headers.get("Retry-After") !== null && Number.isFinite(s) && s >= 0 && s <= MAX_RETRY_AFTER ? s : null;
+}
+
+async function waitOut(seconds, what) {
+  document.body.dataset.rateWaits = Number(document.body.dataset.rateWaits || 0) + 1;
+  const line = document.getElementById("rate-line");
+  if (line) line.textContent = `the service asks to slow down: ${what} again in ${seconds} s`;
+  await sleep(Math.max(seconds, 0.1) * 1000);
+  if (line) line.textContent = "";
+}
+
 async function api(method, path, body) {
   const headers = { "Content-Type": "application/json", "Accept": "application/json" };
   const t = token();
   if (t) headers["Authorization"] = "Bearer " + t;
-  const r = await fetch("/v1" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body),
-                                        credentials: "omit", cache: "no-store" });
+  let r;
+  for (let tries = 0; ; tries++) {
+    r = await fetch("/v1" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+                                    credentials: "omit", cache: "no-store" });
+    const wait = method === "GET" && tries < RATE_RETRIES ? retryAfter(r) : null;
+    if (wait === null) break;
+    await r.body?.cancel();
+    await waitOut(wait, "GET " + path.split("?")[0]);
+  }
   if (r.status === 401) { logout("the token was refused: " + (await r.json()).detail); throw new Error("401"); }
   const data = r.status === 204 ? null : await r.json();
   if (!r.ok) { const e = new Error(data && (data.detail || data.title) || r.statusText); e.status = r.status; throw e; }
@@ -141,6 +168,7 @@ async function listStream(me) {
   if (me.cursor) headers["Last-Event-ID"] = me.cursor;
   const r = await fetch("/v1/events", { headers, signal: ctrl.signal, credentials: "omit", cache: "no-store" });
   if (r.status === 401) { logout("the token was refused"); return "401"; }
+  if (retryAfter(r) !== null) { await r.body?.cancel(); return { retryAfter: retryAfter(r) }; }
   if (!r.ok || !(r.headers.get("content-type") || "").startsWith("text/event-stream")) {
     throw new Error("list stream: " + r.status);
   }
@@ -169,6 +197,10 @@ async function followList(me) {
     try {
       const how = await listStream(me);
       if (how === "401") return;
+      if (how && how.retryAfter !== undefined) {  // refused (rate or stream cap): not a failure, wait as asked
+        await waitOut(how.retryAfter, "the list's event stream");
+        continue;
+      }
       failures = 0;  // closed by the server (its time limit): reconnect at once, with the cursor
     } catch (e) {
       if (e.name === "AbortError" || view !== me) return;
@@ -397,6 +429,11 @@ async function streamEvents(cid) {
   if (view.seq) headers["Last-Event-ID"] = String(view.seq);
   const r = await fetch(`/v1/campaigns/${cid}/events?after=${view.seq}`, { headers, signal: ctrl.signal,
                                                                          credentials: "omit", cache: "no-store" });
+  if (retryAfter(r) !== null) {  // refused (rate or stream cap): wait as asked, then the caller opens it again
+    await r.body?.cancel();
+    await waitOut(retryAfter(r), "the campaign's event stream");
+    return "refused";
+  }
   if (!r.ok) throw new Error("events: " + r.status);
   const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
   let ended = false;
