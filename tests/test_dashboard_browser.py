@@ -24,7 +24,16 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from tests.test_service_support import Service, add_token, hammered, tiny_spec, wait_for, wait_state, wait_units
+from tests.test_service_support import (
+    Service,
+    add_token,
+    hammered,
+    running_service,
+    tiny_spec,
+    wait_for,
+    wait_state,
+    wait_units,
+)
 from workers import closed_forms as cf
 from workers import status as st
 
@@ -350,14 +359,9 @@ def test_traced_boundaries_are_drawn_as_the_boundaries_table_with_the_styles_of_
 def limited(tmp_path_factory):
     """A service with a low request rate (four a second, a burst of four): the page meets its 429s while
     the hammer's 24 connections ask about 24 times a second."""
-    state = tmp_path_factory.mktemp("dashboard-limited")
-    service = Service(state, "--workers", "1", "--rate-limit", "4", "--rate-burst", "4")
-    service.alice = add_token(state, "alice")
-    try:
-        service.start(timeout=300)
+    with running_service(tmp_path_factory.mktemp("dashboard-limited"), "--workers", "1", "--rate-limit", "4",
+                         "--rate-burst", "4") as service:
         yield service
-    finally:
-        service.stop()
 
 
 @pytest.mark.timeout(1800)  # a service of its own and a campaign: on a loaded 2-core machine more than 600 s

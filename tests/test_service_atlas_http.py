@@ -29,6 +29,7 @@ from tests.test_service_support import (
     child_env,
     events,
     hammered,
+    running_service,
     tiny_spec,
     wait_for,
     wait_state,
@@ -496,14 +497,9 @@ sys.stdout.write(base64.b64encode(pickle.dumps((ds, waits))).decode())
 @pytest.fixture(scope="module")
 def limited(tmp_path_factory):
     """A service with a low request rate (five a second, a burst of five)."""
-    state = tmp_path_factory.mktemp("atlas-http-limited")
-    service = Service(state, "--workers", "1", "--rate-limit", "5", "--rate-burst", "5")
-    service.alice = add_token(state, "alice")
-    try:
-        service.start(timeout=300)
+    with running_service(tmp_path_factory.mktemp("atlas-http-limited"), "--workers", "1", "--rate-limit", "5",
+                         "--rate-burst", "5") as service:
         yield service
-    finally:
-        service.stop()
 
 
 def _read_hammered(svc, cid: str, tmp_path: Path, how: str) -> str:

@@ -322,3 +322,16 @@ def hammered(service, token: str, *, until=None, seconds: float = 60.0, connecti
         stop.set()
         for t in threads:
             t.join(timeout=60)
+
+
+@contextlib.contextmanager
+def running_service(state: Path, *args: str, users=("alice",), timeout: float = 300, **kw):
+    """A started :class:`Service` on ``state`` with a token per user (``service.alice``, ...), stopped after."""
+    service = Service(state, *args, **kw)
+    for user in users:
+        setattr(service, user, add_token(state, user))
+    try:
+        service.start(timeout=timeout)
+        yield service
+    finally:
+        service.stop()
