@@ -51,17 +51,20 @@ def int_arg(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
-def int_at_least(name: str, minimum: int):
-    """An argparse type: an integer >= ``minimum`` (argparse names the option ``name`` in its one-line error)."""
+def int_at_least(name: str, minimum: int, maximum: int | None = None):
+    """An argparse type: an integer >= ``minimum`` (and <= ``maximum`` if given; argparse names the option
+    ``name`` in its one-line error)."""
     what = "a positive integer" if minimum == 1 else "a non-negative integer" if minimum == 0 \
         else f"an integer >= {minimum}"
+    if maximum is not None:
+        what = f"an integer from {minimum} to {maximum}"
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be {what} (got {text!r})") from None
-        if value < minimum:
+        if value < minimum or (maximum is not None and value > maximum):
             raise argparse.ArgumentTypeError(f"must be {what} (got {value})")
         return value
 

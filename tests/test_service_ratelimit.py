@@ -154,7 +154,8 @@ def test_the_buckets_are_bounded():
 
 @pytest.mark.parametrize("option, value", [("--rate-limit", "0"), ("--rate-limit", "nan"), ("--rate-limit", "fast"),
                                            ("--rate-burst", "0"), ("--user-max-polls", "0"),
-                                           ("--user-max-polls", "many")])
+                                           ("--user-max-polls", "many"), ("--worker-nice", "20"),
+                                           ("--worker-nice", "-1"), ("--worker-nice", "low")])
 def test_bad_rate_options_are_one_line_exit_2(tmp_path, option, value):
     r = sweep("serve", "--state", str(tmp_path / "state"), option, value, timeout=120)
     assert r.returncode == 2, (r.returncode, r.stderr)

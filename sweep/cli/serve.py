@@ -100,6 +100,9 @@ def register(subparsers) -> None:
     p.add_argument("--user-max-polls", type=int_at_least("--user-max-polls", 1), default=d.user_max_polls,
                    metavar="N", help=f"long polls (`?wait=`) waiting at once per user; one more gets 429 "
                                      f"(default {d.user_max_polls})")
+    p.add_argument("--worker-nice", type=int_at_least("--worker-nice", 0, 19), default=d.worker_nice, metavar="N",
+                   help=f"nice value added to the embedded cluster's workers and the summary process, so that "
+                        f"the API answers first (default {d.worker_nice}; 0 on a machine they need not share)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--access-log", action="store_true", help="log every request (method, path, status)")
     p.add_argument("--log-max-bytes", type=int_at_least("--log-max-bytes", 1024), default=d.log_max_bytes,
@@ -297,7 +300,7 @@ def _serve(args) -> int:
                            tls_key=Path(args.tls_key).resolve() if args.tls_key else None,
                            behind_tls_proxy=args.behind_tls_proxy, log_max_bytes=args.log_max_bytes,
                            rate_limit=args.rate_limit, rate_burst=args.rate_burst,
-                           user_max_polls=args.user_max_polls)
+                           user_max_polls=args.user_max_polls, worker_nice=args.worker_nice)
     db = _open_db(args)
     try:
         has_tokens = db.has_tokens()
