@@ -44,12 +44,15 @@ def svc(tmp_path_factory):
     tokens = {u: add_token(state, u, admin=(u == "root")) for u in ("alice", "bob", "carol", "root")}
     # holds only the campaigns a test gives an h of its own (HELD_*), and lets every other unit through
     gate = UnitGate(tmp_path_factory.mktemp("service-gate"), hold=900, selective=True)
+    # workers at the service's own priority (`--worker-nice 0`): these tests time no request against a
+    # campaign, and at the default nice 10 a loaded machine (the stress runs beside two busy processes) gave
+    # their campaigns a tenth of a core
     service = Service(state, "--workers", "2", "--max-running", "2", "--user-max-running", "1",
                       "--max-body-bytes", "20000", "--max-points", "5000", "--max-cells", "50",
-                      "--cancel-timeout", str(CANCEL_TIMEOUT), "--access-log", env=gate.env())
+                      "--cancel-timeout", str(CANCEL_TIMEOUT), "--access-log", "--worker-nice", "0", env=gate.env())
     service.tokens, service.gate = tokens, gate
     try:
-        service.start(timeout=300)  # a hang guard: the embedded workers (nice 10) start slowly under load
+        service.start(timeout=300)  # a hang guard: the embedded workers start slowly under load
         yield service
     finally:
         service.stop()
@@ -173,8 +176,12 @@ def test_idempotency_key_makes_one_campaign(svc, alice, root):
 
 def test_cancel_running_then_resubmit_completes(svc, alice):
     gate = svc.gate
-    spec = tiny_spec(cells=9, h=[HELD_CANCEL], c1={"start": 0.15, "stop": 0.75, "num": 12},
-                     omega={"start": -0.1, "stop": 0.6, "num": 20})
+    # four units (2 c1 x 2 branches), one in flight at a time: one committed before the cancel, three
+    # computed after the resubmission (it was 24 units of 20 points: under two busy processes and other test
+    # runs the resubmitted 23, one at a time on workers at nice 10 at about 15 s each, took the test past
+    # pytest's 600 s with the service's start)
+    spec = tiny_spec(cells=9, h=[HELD_CANCEL], c1={"start": 0.15, "stop": 0.75, "num": 2},
+                     omega={"start": -0.1, "stop": 0.6, "num": 10})
     spec["run"].update(c1_per_unit=1, window=1)  # one unit in flight
     gate.hold_h(HELD_CANCEL)
     r = alice.post("/campaigns", json=spec)
@@ -360,3 +367,15 @@ def test_running_caps_fair_share_and_priority(svc, alice, bob, root):
         time.sleep(0.1)
     started = {cid: c["started"] for cid, c in states.items()}
     assert started[a1] < started[b1] < started[a3] < started[a2]  # bob is not behind alice's queue; priority
+
+
+def test_the_workers_run_at_the_given_nice(svc):
+    """`--worker-nice 0`: the embedded cluster's workers (the nannies and their worker processes) have the
+    runner's own nice value, not the default's 10 more (os.nice is relative: the runner may be niced)."""
+    import psutil
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    workers = [p for p in psutil.Process(svc.proc.pid).children(recursive=True)
+               if any("dask_worker" in a or "spawn_main" in a for a in p.cmdline())]
+    assert len(workers) >= 2, [p.cmdline() for p in psutil.Process(svc.proc.pid).children(recursive=True)]
+    assert {p.nice() for p in workers} == {base}, [(p.pid, p.nice(), p.cmdline()[:3]) for p in workers]
