@@ -84,19 +84,26 @@ def svc(tmp_path_factory):
         service.stop()
 
 
-@pytest.fixture
-def page(browser, svc, tmp_path):
-    """A fresh page; a test body runs inside ``with shots(pg):`` so that a failure saves a screenshot."""
+@contextlib.contextmanager
+def new_page(browser, out, timeout_ms: int = 60_000):
+    """A page in a context of its own (closed after), its errors in ``pg.errors``, ``pg.out`` for screenshots."""
     context = browser.new_context(viewport={"width": 1300, "height": 1000})
     pg = context.new_page()
     errors: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.errors, pg.out = errors, tmp_path
-    pg.set_default_timeout(60_000)
+    pg.errors, pg.out = errors, out
+    pg.set_default_timeout(timeout_ms)
     try:
         yield pg
     finally:
         context.close()
+
+
+@pytest.fixture
+def page(browser, svc, tmp_path):
+    """A fresh page; a test body runs inside ``with shots(pg):`` so that a failure saves a screenshot."""
+    with new_page(browser, tmp_path) as pg:
+        yield pg
 
 
 @contextlib.contextmanager
@@ -374,35 +381,27 @@ def test_the_page_waits_out_the_rate_limit(browser, limited, tmp_path):
     cid = c.post("/campaigns", json=tiny_spec(cells=9)).json()["id"]
     wait_state(c, cid, ["succeeded"], timeout=900)
     ds = atlas_of(c, cid)
-    context = browser.new_context(viewport={"width": 1300, "height": 1000})
-    pg = context.new_page()
-    pg.errors, pg.out = [], tmp_path
-    pg.on("pageerror", lambda e: pg.errors.append(str(e)))
-    pg.set_default_timeout(120_000)
     refused = []
-    pg.on("response", lambda r: refused.append(r.url) if r.status == 429 else None)
-    try:
-        with shots(pg):
-            pg.goto(f"{limited.url}/ui")
-            # the hammer stops at the page's first 429 of each phase, so that the page's retries then succeed
-            with hammered(limited, limited.alice, until=lambda: len(refused) >= 1) as hammer:
-                wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)  # the bucket is empty now
-                pg.fill("#token", limited.alice)
-                pg.click("#login-form button")
-                pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"][data-state="succeeded"]')
-            waits_list = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
-            before = len(refused)
-            with hammered(limited, limited.alice, until=lambda: len(refused) > before) as hammer:
-                wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)
-                pg.click(f'#campaigns tr[data-id="{cid}"] a')
-                wait_done(pg, cid)
-                pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {ds.status.size}")
-            waits = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
-            page_429 = [u for u in refused if "/v1/" in u]
-            assert waits_list >= 1 and waits > waits_list, (waits_list, waits, page_429)
-            assert len(page_429) == waits, (waits, page_429)  # every 429 the page met was waited out
-            assert pg.locator("#summary tbody tr").count() == ds.sizes["branch"]
-            assert pg.inner_text("#rate-line") == ""
-            assert not pg.errors, pg.errors
-    finally:
-        context.close()
+    with new_page(browser, tmp_path, timeout_ms=120_000) as pg, shots(pg):
+        pg.on("response", lambda r: refused.append(r.url) if r.status == 429 else None)
+        pg.goto(f"{limited.url}/ui")
+        # the hammer stops at the page's first 429 of each phase, so that the page's retries then succeed
+        with hammered(limited, limited.alice, until=lambda: len(refused) >= 1) as hammer:
+            wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)  # the bucket is empty now
+            pg.fill("#token", limited.alice)
+            pg.click("#login-form button")
+            pg.wait_for_selector(f'#campaigns tr[data-id="{cid}"][data-state="succeeded"]')
+        waits_list = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
+        before = len(refused)
+        with hammered(limited, limited.alice, until=lambda: len(refused) > before) as hammer:
+            wait_for(lambda: sum(hammer), bool, timeout=60, interval=0.02)
+            pg.click(f'#campaigns tr[data-id="{cid}"] a')
+            wait_done(pg, cid)
+            pg.wait_for_function(f"() => document.querySelectorAll('rect.cell').length === {ds.status.size}")
+        waits = int(pg.evaluate("+(document.body.dataset.rateWaits || 0)"))
+        page_429 = [u for u in refused if "/v1/" in u]
+        assert waits_list >= 1 and waits > waits_list, (waits_list, waits, page_429)
+        assert len(page_429) == waits, (waits, page_429)  # every 429 the page met was waited out
+        assert pg.locator("#summary tbody tr").count() == ds.sizes["branch"]
+        assert pg.inner_text("#rate-line") == ""
+        assert not pg.errors, pg.errors
