@@ -15,9 +15,9 @@ function token() { return sessionStorage.getItem(TOKEN_KEY); }
 const RATE_RETRIES = 5, MAX_RETRY_AFTER = 60;
 
 function retryAfter(r) {
-  if (r.status !== 429) return null;
-  const s = Number(r.headers.get("Retry-After"));
-  return r.headers.get("Retry-After") !== null && Number.isFinite(s) && s >= 0 && s <= MAX_RETRY_AFTER ? s : null;
+  const header = r.status === 429 ? r.headers.get("Retry-After") : null;
+  const s = Number(header);
+  return header !== null && Number.isFinite(s) && s >= 0 && s <= MAX_RETRY_AFTER ? s : null;
 }
 
 async function waitOut(seconds, what) {
@@ -168,7 +168,8 @@ async function listStream(me) {
   if (me.cursor) headers["Last-Event-ID"] = me.cursor;
   const r = await fetch("/v1/events", { headers, signal: ctrl.signal, credentials: "omit", cache: "no-store" });
   if (r.status === 401) { logout("the token was refused"); return "401"; }
-  if (retryAfter(r) !== null) { await r.body?.cancel(); return { retryAfter: retryAfter(r) }; }
+  const wait = retryAfter(r);
+  if (wait !== null) { await r.body?.cancel(); return { retryAfter: wait }; }
   if (!r.ok || !(r.headers.get("content-type") || "").startsWith("text/event-stream")) {
     throw new Error("list stream: " + r.status);
   }
@@ -429,9 +430,10 @@ async function streamEvents(cid) {
   if (view.seq) headers["Last-Event-ID"] = String(view.seq);
   const r = await fetch(`/v1/campaigns/${cid}/events?after=${view.seq}`, { headers, signal: ctrl.signal,
                                                                          credentials: "omit", cache: "no-store" });
-  if (retryAfter(r) !== null) {  // refused (rate or stream cap): wait as asked, then the caller opens it again
+  const wait = retryAfter(r);
+  if (wait !== null) {  // refused (rate or stream cap): wait as asked, then the caller opens it again
     await r.body?.cancel();
-    await waitOut(retryAfter(r), "the campaign's event stream");
+    await waitOut(wait, "the campaign's event stream");
     return "refused";
   }
   if (!r.ok) throw new Error("events: " + r.status);
