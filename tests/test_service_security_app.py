@@ -18,7 +18,7 @@ import httpx
 import pytest
 
 from tests.test_service_security_support import EnvService
-from tests.test_service_support import add_token, sweep, tiny_spec, wait_for, wait_state
+from tests.test_service_support import add_token, raw_socket, read_all, sweep, tiny_spec, wait_for, wait_state
 
 pytestmark = pytest.mark.slow
 
@@ -221,11 +221,32 @@ def test_event_streams_are_capped_per_user(held):
             iterators.append(lines)
             next(lines)
         with _client(held, "erin") as c:
+            asked = time.monotonic()
             r = c.get(f"/campaigns/{cid}/events", headers={"Accept": "text/event-stream"})
+            answered = time.monotonic()
             # (the streams opened first must still be open: they close after STREAM_MAX_SECONDS)
-            assert time.monotonic() - t0 < STREAM_MAX_SECONDS, "opening the streams took too long to test the cap"
-            _assert_problem(r, (429,))
+            assert answered - t0 < STREAM_MAX_SECONDS, "opening the streams took too long to test the cap"
+            body = _assert_problem(r, (429,))
+            assert f"the cap is {cap}" in body["detail"] and "campaigns/{id}?wait=" in body["detail"], body
+            assert int(r.headers["retry-after"]) >= 1, r.headers
+            # refused by the front door's protocol, as a rate-limit refusal is: held a second, then a close
+            # (the route refused it at once, so a client asking again at once was refused as fast as it asked)
+            assert answered - asked >= 0.9 and r.headers.get("connection") == "close", (answered - asked, r.headers)
+            listing = c.get("/events", headers={"Accept": "text/event-stream"})  # the list's stream: the same cap
+            assert "poll `GET /v1/campaigns`" in _assert_problem(listing, (429,))["detail"], listing.text
             assert c.get(f"/campaigns/{cid}/events").status_code == 200  # a JSON page is not a stream
+        assert time.monotonic() - t0 < STREAM_MAX_SECONDS - 2, "the streams may close before the raw checks"
+        head = (f"GET /v1/campaigns/{cid}/events HTTP/1.1\r\nHost: 127.0.0.1:{held.port}\r\n"
+                f"Authorization: Bearer {held.tokens['erin']}\r\nAccept: text/event-stream\r\n").encode()
+        with raw_socket(held.port, head + b"\r\n" + b"GET /v1/queue HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n") as raw:
+            reply = read_all(raw)  # a request pipelined behind the refused one is never answered
+        assert reply.startswith(b"HTTP/1.1 429 ") and reply.count(b"HTTP/1.1 ") == 1, reply[:400]
+        assert b"Too many event streams" in reply, reply[:400]
+        # with a body the protocol leaves it to the route (its body must be read first): the same refusal
+        with raw_socket(held.port, head + b"Connection: close\r\nContent-Type: application/json\r\n"
+                        b"Content-Length: 2\r\n\r\n{}") as raw:
+            reply = read_all(raw)
+        assert reply.startswith(b"HTTP/1.1 429 ") and b"Too many event streams" in reply, reply[:400]
         with _client(held, "alice") as c:  # another user is not affected
             acid = _submit(c, tiny_spec(cells=8, h=[0.07])).json()["id"]
             with c.stream("GET", f"/campaigns/{acid}/events", headers={"Accept": "text/event-stream"}) as r:

@@ -340,7 +340,7 @@ def _serve(args) -> int:
     limits = Limits(header_timeout=config.header_timeout, max_header_bytes=config.max_header_bytes,
                     max_request_line=config.max_request_line, max_connections=max_connections,
                     body_timeout=config.body_timeout, handshake_timeout=config.handshake_timeout,
-                    rate_limit=rate_limited)
+                    rate_limit=rate_limited, stream_refusal=app.state.stream_refusal)
 
     def open_mode() -> bool:
         return not app.state.db.has_tokens(ever=True)
@@ -348,7 +348,8 @@ def _serve(args) -> int:
     tls = {"ssl_certfile": os.fspath(config.tls_cert), "ssl_keyfile": os.fspath(config.tls_key)} \
         if config.tls_cert else {}
     # every request meets the front door's checks and the request-rate limit (in the protocol for a request
-    # without a body, else as the ASGI layer after the guard), then the application
+    # without a body, with the cap on a user's event streams, else as the ASGI layer after the guard), then
+    # the application
     serve(Guard(rate_limited, args.host, args.port, open_mode), limits, host=args.host,
           port=args.port, workers=1, log_level=args.log_level, timeout_graceful_shutdown=5, log_config=None,
           lifespan="on", access_log=args.access_log, timeout_keep_alive=config.keep_alive_timeout,

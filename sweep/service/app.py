@@ -161,6 +161,7 @@ def campaign_model(row: dict[str, Any]) -> m.Campaign:
 
 AUTH_RECHECK_SECONDS = 1.0  # a long poll or an event stream checks its token again at least this often
 CAMPAIGN_POLL = f"GET {API_PREFIX}/campaigns/{{id}}?wait="  # what a client refused a stream may poll instead
+LIST_POLL = f"GET {API_PREFIX}/campaigns"  # what a client refused the list's stream may poll instead
 
 
 class BoundedCache:
@@ -199,35 +200,18 @@ class BoundedCache:
 class _PollFastPath:
     """ASGI fast path for the polling hot spot, ``GET /v1/campaigns/{id}`` with no query (no long poll).
 
-    It also refuses an event stream over its user's cap (429, as the route would).
     It answers only the plain success case, from the same pieces as the route (the token check, the
     owner check, the cached serialization); anything else (no or bad token, not found, not yours, a
     query string) goes on to the FastAPI route, which answers it the same way it always does. It saves
     the framework's routing and dependency resolution, most of a request's cost at 100 concurrent polls.
+    (An event stream over its user's cap is refused earlier, by the front door's protocol:
+    ``app.state.stream_refusal``.)
     """
 
-    def __init__(self, app, lookup, stream_refusal=None, retry_after: int = 30):
-        self.app, self.lookup, self.stream_refusal, self.retry_after = app, lookup, stream_refusal, retry_after
+    def __init__(self, app, lookup):
+        self.app, self.lookup = app, lookup
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] == "http" and scope["method"] == "GET" and self.stream_refusal is not None and \
-                scope["path"].endswith("/events"):
-            # an event stream over its user's cap is refused here, before the framework: a client that
-            # retries at once costs the loop a token check, not a whole route (measured: about a hundred
-            # refusals a second from one user who holds a hundred would-be streams)
-            headers = dict(scope["headers"])
-            if b"text/event-stream" in headers.get(b"accept", b""):
-                try:
-                    refusal = self.stream_refusal(headers.get(b"authorization", b"").decode("latin-1") or None)
-                except Exception:  # the route answers (and logs) it
-                    refusal = None
-                if refusal is not None:
-                    await send({"type": "http.response.start", "status": 429,
-                                "headers": [(b"content-type", PROBLEM.encode()),
-                                            (b"content-length", str(len(refusal)).encode()),
-                                            (b"retry-after", b"%d" % self.retry_after)]})
-                    await send({"type": "http.response.body", "body": refusal})
-                    return
         if scope["type"] == "http" and scope["method"] == "GET" and not scope.get("query_string"):
             path = scope["path"]
             prefix = f"{API_PREFIX}/campaigns/"
@@ -842,13 +826,18 @@ def create_app(config: ServiceConfig) -> FastAPI:
     routes_validation.install(app, API_PREFIX, user_dep=UserDep, visible=visible, db=db, dispatcher=dispatcher,
                               problem=ProblemError, responses=_responses)
 
-    def stream_refusal(authorization: str | None) -> bytes | None:
-        """The 429 body for a user already at the stream cap (None: let the route decide)."""
+    def stream_refusal(authorization: str | None, path: str) -> tuple[int, bytes] | None:
+        """(Retry-After, the 429's body) for an event stream's open by a user already at the stream cap (None:
+        let the route decide): for the front door's protocol, which refuses it before uvicorn makes a task
+        (measured: about a hundred refusals a second from one user who holds a hundred would-be streams)."""
         user = fast_user(authorization)
-        return None if user is None else streams.refusal_body(user.name, CAMPAIGN_POLL)
+        if user is None:
+            return None
+        body = streams.refusal_body(user.name, LIST_POLL if path == f"{API_PREFIX}/events" else CAMPAIGN_POLL)
+        return None if body is None else (config.retry_after, body)
 
-    app.add_middleware(_PollFastPath, lookup=poll_lookup, stream_refusal=stream_refusal,
-                       retry_after=config.retry_after)
+    app.add_middleware(_PollFastPath, lookup=poll_lookup)
+    app.state.stream_refusal = stream_refusal
 
     def rate_key(authorization: str | None) -> str | None:
         user = fast_user(authorization)

@@ -14,7 +14,10 @@
   forever). With a request-rate limit (``Limits.rate_limit``, :mod:`sweep.service.ratelimit`), a request
   without a body takes its token as soon as its head is parsed; a refused one is answered 429 after the
   limit's hold and its connection closed, before uvicorn has made a task or a cycle for it (a request
-  pipelined behind it is never answered).
+  pipelined behind it is never answered). An event stream's open (a GET of a path ending in ``/events``
+  with ``Accept: text/event-stream``) by a user who already holds their cap of streams is refused the same
+  way, after its token is taken (``Limits.stream_refusal``: the route's own rule and body,
+  :class:`sweep.service.streams.EventStreams`), so a client that asks again at once is held too.
 - :func:`serve`: uvicorn with that protocol, and a TLS handshake (``--tls-cert``) that must end within
   ``handshake_timeout`` seconds and counts towards ``max_connections`` from the moment the connection
   is accepted (asyncio's own TLS server hands a connection to the HTTP protocol only once its handshake
@@ -62,7 +65,7 @@ class Limits:
 
     def __init__(self, header_timeout: float = 20.0, max_header_bytes: int = 32 * 1024,
                  max_request_line: int = 8 * 1024, max_connections: int = 512, body_timeout: float = 30.0,
-                 handshake_timeout: float = 10.0, rate_limit: Any = None):
+                 handshake_timeout: float = 10.0, rate_limit: Any = None, stream_refusal: Any = None):
         self.header_timeout, self.body_timeout, self.handshake_timeout = header_timeout, body_timeout, \
             handshake_timeout
         self.max_header_bytes = max_header_bytes
@@ -70,6 +73,9 @@ class Limits:
         self.max_connections = max_connections
         # a sweep.service.ratelimit.RateLimit whose refusals of requests without a body are sent by the protocol
         self.rate_limit = rate_limit
+        # stream_refusal(authorization, path): (Retry-After, the 429's body) for an event stream's open over its
+        # user's cap, else None; sent by the protocol like a rate-limit refusal (held, then a close)
+        self.stream_refusal = stream_refusal
 
 
 def _raw_response(status: int, reason: str, detail: str) -> bytes:
@@ -166,11 +172,13 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
     what :func:`serve` shares with the TLS handshakes)."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-    from sweep.service.ratelimit import ADMITTED
+    from sweep.service.ratelimit import ADMITTED, REFUSAL_HOLD
 
     door = _Door(limits)
     waiting = door.waiting  # connections waiting for a request head, oldest first
-    rate_limit = limits.rate_limit
+    rate_limit, stream_refusal = limits.rate_limit, limits.stream_refusal
+    early = rate_limit is not None or stream_refusal is not None
+    hold = REFUSAL_HOLD if rate_limit is None else rate_limit.hold
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer = None
@@ -281,7 +289,7 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
             # a head that arrived in one read: measured here (the request never reaches the application)
             head = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
             self._too_big = self._over(len(self.url), head)
-            if self._too_big is None and rate_limit is not None and self._rate_refused():
+            if self._too_big is None and early and self._refused_early():
                 return
             if self._too_big is None:
                 self._in_body = True  # until on_message_complete (in this read, for a request without a body)
@@ -290,27 +298,40 @@ def guarded_protocol(limits: Limits) -> type[asyncio.Protocol]:
                 self.scope["sweep.peer"] = self.client
                 super().on_headers_complete()
 
-        def _rate_refused(self) -> bool:
-            """Take the request's token from the rate limit here, before a task exists; True if it is refused
-            (its 429 then goes out after the limit's hold, and the connection closes). A request with a body,
-            or pipelined behind one in progress, is left to the limit's ASGI layer (a close with its body
-            unread could reset the connection before the client reads the 429)."""
-            auth = None
+        def _refused_early(self) -> bool:
+            """Take the request's token from the rate limit here, before a task exists, and refuse an event
+            stream's open over its user's cap; True if the request is refused (its 429 then goes out after
+            the limit's hold, and the connection closes). A request with a body, or pipelined behind one in
+            progress, is left to the limit's ASGI layer and to the route (a close with its body unread could
+            reset the connection before the client reads the 429)."""
+            auth = accept = None
             for k, v in self.headers:
                 if k == b"content-length" and v.strip() not in (b"", b"0") or k == b"transfer-encoding":
                     return False
                 if k == b"authorization" and auth is None:
                     auth = v.decode("latin-1")
+                elif k == b"accept":
+                    accept = v
             if self.cycle is not None and not self.cycle.response_complete:
                 return False
-            refused = rate_limit.check(auth, self.client, self.url.split(b"?", 1)[0].decode("latin-1"))
-            self.scope[ADMITTED] = True
+            path = self.url.split(b"?", 1)[0].decode("latin-1")
+            refused = None
+            if rate_limit is not None:
+                refused = rate_limit.check(auth, self.client, path)
+                self.scope[ADMITTED] = True
+            if refused is None and stream_refusal is not None and accept is not None and \
+                    b"text/event-stream" in accept and path.endswith("/events") and \
+                    self.parser.get_method() == b"GET":
+                try:
+                    refused = stream_refusal(auth, path)
+                except Exception:  # the route answers (and logs) it
+                    refused = None
             if refused is None:
                 return False
             self._too_big = _HELD
             self.transport.pause_reading()
             retry, body = refused
-            self.loop.call_later(rate_limit.hold, self._send_held, _raw_problem(
+            self.loop.call_later(hold, self._send_held, _raw_problem(
                 429, "Too Many Requests", body, b"retry-after: %d\r\n" % retry))
             return True
 

@@ -2,8 +2,9 @@
 
 Both streams of the service, a campaign's events (``GET /v1/campaigns/{id}/events``) and the live campaign
 list (``GET /v1/events``, :mod:`sweep.service.routes_live`), are opened by :meth:`EventStreams.response`:
-it refuses a user already holding ``cap`` streams (429 with ``Retry-After``; the fast path of
-:mod:`sweep.service.app` sends the same body from :meth:`EventStreams.refusal`), counts the stream until it
+it refuses a user already holding ``cap`` streams (429 with ``Retry-After``; the front door's protocol,
+:func:`sweep.service.guard.guarded_protocol`, sends the same body from :meth:`EventStreams.refusal_body`
+before a request without a body reaches the application), counts the stream until it
 ends, however it ends (its generator finishing, or the response's background task after a disconnect), and
 checks on every turn of the route's event loop (the loop yields None at its top): a revoked or expired token
 ends the stream with an ``error`` event (a stream never outlives its token), and ``max_seconds`` after its start
