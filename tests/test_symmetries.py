@@ -2,7 +2,9 @@
 
 On the phase-locked path h enters only through chi = sqrt(h^2 - Gamma^2), so h -> -h holds there by
 construction; the symmetry is tested on the general path (complex Newton on the full eq:stationary_system),
-against psi -> i psi (PHYSICS.md section 3) and a residual written out here from the equation itself.
+against psi -> i psi (PHYSICS.md section 3) and a residual written out here from the equation itself. What the
+phase-locked path owes is that construction kept exact, bit for bit, in every atlas variable: a campaign commits
+a unit at -h as its mirror at +h on that premise (sweep.plan.Plan.mirror).
 """
 
 import numpy as np
@@ -38,6 +40,30 @@ def test_sign_of_h_is_not_physics(branch):
         if name in ("status", "newton_iterations", "residual"):
             continue
         assert_allclose(b[name], a[name], rtol=1e-9, atol=1e-10, equal_nan=True, err_msg=name)
+
+
+@pytest.mark.parametrize("boundary,spectrum,audit", [("paper", "dense", 0.0), ("paper", "tridiagonal", 0.3),
+                                                     ("open", "dense", 0.3)])
+def test_the_phase_locked_unit_at_minus_h_is_the_unit_at_h_bit_for_bit(boundary, spectrum, audit):
+    """What lets a campaign compute a unit at -h as its mirror at +h (sweep.plan.Plan.mirror): on the
+    phase-locked path every atlas variable at -h, the verdict's larger lattices and the audited points
+    included, is bit for bit the one at +h (not only to round-off: the atlas is the same whichever of the
+    two was computed). Both branches, a driven line crossing the s = -1 boundary and a |h| < Gamma one."""
+    c1 = [0.3, 0.7]
+    rng = np.random.default_rng(7)  # and three drives drawn at random (Gamma < h: a state exists)
+    drives = [(0.05, 0.04), (0.03, 0.04)] + [(g + rng.uniform(0.001, 0.2), g) for g in rng.uniform(0.0, 0.1, 3)]
+    for branch in (1, -1):
+        for h, gamma in drives:
+            kw = dict(cells=12, boundary=boundary, spectrum=spectrum, audit_fraction=audit)
+            a = compute_unit(OMEGA, c1, h, gamma, branch, **kw)
+            b = compute_unit(OMEGA, c1, -h, gamma, branch, **kw)
+            for name in VARIABLES:
+                assert np.array_equal(a[name], b[name], equal_nan=True), (name, branch, h)
+            if h > gamma:
+                assert (a["status"] == st.OK).sum() > 15, a["status"]
+                if audit:
+                    assert np.isfinite(a["spectrum_audit"]).any()
+    assert (a["verdict"] != 0).any()
 
 
 @pytest.mark.parametrize("branch", [1, -1])

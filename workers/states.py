@@ -67,10 +67,13 @@ def audit_mask(n: int, fraction: float, seed: int) -> np.ndarray:
 
 
 def line_seed(c1: float, h: float, gamma: float, branch: int) -> int:
-    """A seed fixed by the omega line (so a re-run audits the same points), independent of the process."""
+    """A seed fixed by the omega line (so a re-run audits the same points), independent of the process.
+
+    By |h|: the lines at h and -h audit the same points (the sign of h is not physics, PHYSICS.md section 3;
+    a campaign may compute the line at -h as its mirror at +h, :meth:`sweep.plan.Plan.mirror`)."""
     import zlib
 
-    return zlib.crc32(np.array([c1, h, gamma, branch], dtype=float).tobytes())
+    return zlib.crc32(np.array([c1, abs(h), gamma, branch], dtype=float).tobytes())
 
 
 @dataclass
