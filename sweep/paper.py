@@ -390,7 +390,9 @@ def extra_branches(outdir: Path, stores: dict, tol: float) -> FigureRecord:
     return FigureRecord("extra_branches", "Not in the paper: both branches side by side at the same (Γ, h)",
                         "At Γ = 0.04 the two phase-locked branches s = ±1 coexist at the same h; the branch, not "
                         "the sign of h, decides stability. The rows (h = +0.05, h = −0.05) agree to "
-                        f"{diff:.1e} (PHYSICS.md §3).",
+                        f"{diff:.1e} (PHYSICS.md §3): the campaign computes each such pair once and commits the "
+                        "row at −h as its mirror (docs/campaigns.md); that the two rows are the same bit for bit "
+                        "when each is computed is tests/test_symmetries.py's check.",
                         _save(fig, outdir, "extra_branches"),
                         {"gamma": 0.04, "h": "±0.05", "branch": "±1", "stability tolerance": tol},
                         [_rel(stores["paper_fig5_driven"], outdir)],

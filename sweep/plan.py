@@ -3,21 +3,24 @@
 A unit is all of omega for a block of ``run.c1_per_unit`` c1 values at one (branch, gamma, h); its chunk
 shape is (1, 1, 1, c1_per_unit, n_omega) in the atlas dimension order (branch, gamma, h, c1, omega); the
 last c1 block may be shorter. Which units are pending is a pure function of the plan and the stored
-``status`` (:func:`unit_states`, :func:`pending_units`): no dask, no I/O.
+``status`` (:func:`unit_states`, :func:`pending_units`): no dask, no I/O. A unit at -h whose unit at +h is
+pending too is committed by the same task (:func:`with_mirrors`: the sign of h is not physics).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from sweep.spec import CampaignSpec, spec_hash
 from workers import status as st
 
-__all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "PENDING", "DONE", "FAILED",
+__all__ = ["DIMS", "Unit", "Plan", "make_plan", "unit_states", "pending_units", "with_mirrors", "PENDING", "DONE",
+           "FAILED",
            "PanelUnit", "panel_units", "traceable_panels", "panel_key", "ValidationUnit", "validation_key"]
 
 DIMS = ("branch", "gamma", "h", "c1", "omega")
@@ -30,7 +33,9 @@ FAILED = 2  # committed as failed by the driver (the task raised or kept killing
 
 @dataclass(frozen=True)
 class Unit:
-    """One work unit: its indices in unit space (branch, gamma, h, c1 block) and its parameters."""
+    """One work unit: its indices in unit space (branch, gamma, h, c1 block) and its parameters.
+
+    ``mirrors``: the units at -h that its task also commits, with the same arrays (:func:`with_mirrors`)."""
 
     index: tuple[int, int, int, int]
     branch: int
@@ -38,6 +43,7 @@ class Unit:
     h: float
     c1_start: int
     c1_stop: int
+    mirrors: tuple[Unit, ...] = field(default=(), compare=False, repr=False)
 
     @property
     def region(self) -> dict[str, slice]:
@@ -89,8 +95,24 @@ class Plan:
         return (unit.c1_stop - unit.c1_start) * self.shape[4]
 
     def key(self, unit: Unit) -> str:
-        """The deterministic dask task key of a unit (same spec, same unit -> same key)."""
-        return f"sweep-unit-{self.hash[:16]}-{unit.name}"
+        """The deterministic dask task key of a unit (same spec, same unit and mirrors -> same key)."""
+        return f"sweep-unit-{self.hash[:16]}-{unit.name}" + "".join(f"+{m.name}" for m in unit.mirrors)
+
+    def mirror(self, unit: Unit) -> Unit | None:
+        """The unit at -h with the same branch, gamma and c1 block, if the campaign may commit one as the other.
+
+        The sign of h is not physics (PHYSICS.md section 3: psi -> i psi maps the lattice at h onto the one at
+        -h, branch onto branch), and on the phase-locked path every atlas variable at -h, the verdict's and the
+        audit's included, is bit for bit the one at +h (tests/test_symmetries.py): so a grid holding both h and
+        -h computes each such pair once. None for h = 0, for an h whose -h is not on the grid, and on the
+        general path (its Newton iterates at -h are its own: equal to round-off, not bit for bit)."""
+        if self.spec.solver.method != "phase-locked" or unit.h == 0.0:
+            return None
+        hit = np.flatnonzero(self.spec.axes["h"] == -unit.h)
+        if hit.size == 0:
+            return None
+        ib, ig, _, ic = unit.index
+        return self.unit((ib, ig, int(hit[0]), ic))
 
 
 @dataclass(frozen=True)
@@ -176,6 +198,22 @@ def pending_units(plan: Plan, states: np.ndarray, *, retry_failed: bool = False)
     if retry_failed:
         todo |= states == FAILED
     return [plan.unit(index) for index in zip(*np.nonzero(todo))]
+
+
+def with_mirrors(plan: Plan, pending: list[Unit]) -> list[Unit]:
+    """The tasks for ``pending`` units: where a unit and its mirror (:meth:`Plan.mirror`) are both pending, the
+    one at h > 0 carries the other in ``mirrors`` (computed once, committed to both regions) and the other is
+    left out; every other unit is its own task. Plan order of the tasks. A mirror left pending alone (its
+    partner committed, or a run killed between the two commits) is computed as itself: the same values."""
+    waiting = {u.index for u in pending}
+    tasks = []
+    for unit in pending:
+        partner = plan.mirror(unit)
+        if partner is None or partner.index not in waiting:
+            tasks.append(unit)
+        elif unit.h > 0:
+            tasks.append(dataclasses.replace(unit, mirrors=(partner,)))
+    return tasks
 
 
 @dataclass(frozen=True)

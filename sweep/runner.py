@@ -31,7 +31,7 @@ import numpy as np
 
 from sweep import store as st_store
 from sweep.errors import ClusterError, InputError, StoreError
-from sweep.plan import DONE, FAILED, PENDING, Plan, Unit, make_plan, pending_units
+from sweep.plan import DONE, FAILED, PENDING, Plan, Unit, make_plan, pending_units, with_mirrors
 from sweep.spec import CampaignSpec, check_size, load_spec, parse_spec
 from sweep.storage import location
 from workers import status as st
@@ -53,6 +53,8 @@ def run_unit(store: str, unit: Unit, params: dict[str, Any], run_id: str | None)
     cpu = time.thread_time() - cpu0
     t0 = time.perf_counter()
     st_store.write_unit(store, unit, out, run_id)
+    for mirror in unit.mirrors:  # the units at -h: the same arrays, bit for bit (sweep.plan.Plan.mirror)
+        st_store.write_unit(store, mirror, out, run_id)
     values, counts = np.unique(out["status"], return_counts=True)
     return {"compute_seconds": float(out["compute_seconds"]), "write_seconds": time.perf_counter() - t0,
             "cpu_seconds": cpu,
@@ -69,6 +71,8 @@ class UnitResult:
     statuses: dict[int, int] = field(default_factory=dict)
     error: str | None = None
     cpu_seconds: float = 0.0  # CPU time of the compute (less than compute_seconds when the machine is shared)
+    mirror_of: str | None = None  # committed by the task of this unit (its mirror at +h), not computed itself
+    mirrored: list[UnitResult] = field(default_factory=list)  # the results of ``unit.mirrors``, committed with it
 
 
 @dataclass
@@ -89,6 +93,7 @@ class CampaignResult:
     stopped: bool = False
     torn_units: int = 0
     units_lost: int = 0  # cancelled futures (scheduler lost, or cancelled from outside): left pending
+    units_mirrored: int = 0  # of units_computed: committed as the mirror at -h of a unit computed at +h
     units: list[UnitResult] = field(default_factory=list)
 
     @property
@@ -164,15 +169,19 @@ class Campaign:
                 st_store.uncommit(self.path, unit)
             if scan.torn:
                 self.say(f"found {len(scan.torn)} torn status chunk(s); their units will be recomputed")
-            self.pending = pending_units(self.plan, scan.states, retry_failed=self.retry_failed)
+            self.pending = with_mirrors(self.plan, pending_units(self.plan, scan.states,
+                                                                 retry_failed=self.retry_failed))
+            n_pending = sum(1 + len(u.mirrors) for u in self.pending)
+            n_mirrors = n_pending - len(self.pending)
             done = scan.count(DONE) + (scan.count(FAILED) if not self.retry_failed else 0)
             self.result = CampaignResult(str(self.path), self.plan.hash, self.plan.n_units, done,
                                          torn_units=len(scan.torn))
             n_failed = scan.count(FAILED)
             what = "created" if created else "reopened"
             extra = f", {n_failed} failed (retry with --retry-failed)" if n_failed and not self.retry_failed else ""
+            mirrored = f" ({n_mirrors} of them at -h, as the mirror of a unit at +h)" if n_mirrors else ""
             self.say(f"store: {what} {os.fspath(self.path)}: {done} of {self.plan.n_units} units done{extra}, "
-                     f"{len(self.pending)} to compute")
+                     f"{n_pending} to compute{mirrored}")
             if self.pending:  # a run that computes something is recorded for `sweep status`
                 self._progress_doc = st_store.read_progress(self.path)
                 self._progress_doc.setdefault("runs", []).append(
@@ -243,19 +252,21 @@ class Campaign:
         if self.progress and self.pending:
             from tqdm.auto import tqdm
 
-            total = sum(self.plan.points(u) for u in self.pending)
+            total = sum(self.plan.points(u) * (1 + len(u.mirrors)) for u in self.pending)
             self._bar = tqdm(total=total, unit="pt", desc="points", file=sys.stderr,
                              smoothing=0.1, mininterval=0.5)
 
     def finish_unit(self, unit: Unit, status: str, value: Any, error: BaseException | None,
-                on_unit: Callable | None) -> UnitResult:
+                    on_unit: Callable | None) -> UnitResult:
+        """Record a finished or errored task of ``unit`` (and of the mirrors its task commits: their results
+        are in the returned result's ``mirrored``; ``on_unit`` is called for each, the unit's own first)."""
         points = self.plan.points(unit)
         if status != "finished" and self.is_stale_run(error):
             # the task ran for an earlier run that lost the lock (a reused key): it committed nothing and
             # the unit stays pending for the next run; never commit it as failed
             self.say(f"unit {unit.name}: its task belonged to a run that no longer holds the lock; "
                      f"not committed, it stays pending (`sweep resume` computes it)")
-            self.result.units_lost += 1
+            self.result.units_lost += 1 + len(unit.mirrors)
             res = UnitResult(unit, 0, False, error=str(error).splitlines()[0])
             if on_unit is not None:
                 on_unit(res)
@@ -263,32 +274,48 @@ class Campaign:
         if status == "finished":
             res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"],
                              cpu_seconds=value.get("cpu_seconds", 0.0))
-            self.result.units_computed += 1
+            res.mirrored = [UnitResult(m, self.plan.points(m), False, statuses=dict(value["statuses"]),
+                                       mirror_of=unit.name) for m in unit.mirrors]
         else:
             name = type(error).__name__ if error is not None else status
             msg = f"{name}: {error}" if error is not None else status
             msg = msg.splitlines()[0] if msg else name
+            also = "".join(f" (and its mirror {m.name} at h={m.h:g})" for m in unit.mirrors)
             self.say(f"unit {unit.name} (branch={unit.branch}, gamma={unit.gamma:g}, h={unit.h:g}, "
-                     f"c1[{unit.c1_start}:{unit.c1_stop}]) failed: {msg[:300]}; its points are marked failed")
-            try:
-                st_store.write_failed(self.path, unit, self.lock.run_id)
-            except Exception as exc:  # the store itself failed: nothing more to do than tell
-                self.say(f"could not mark unit {unit.name} failed: {exc}")
+                     f"c1[{unit.c1_start}:{unit.c1_stop}]){also} failed: {msg[:300]}; its points are marked failed")
+            for u in (unit, *unit.mirrors):
+                try:
+                    st_store.write_failed(self.path, u, self.lock.run_id)
+                except Exception as exc:  # the store itself failed: nothing more to do than tell
+                    self.say(f"could not mark unit {u.name} failed: {exc}")
             res = UnitResult(unit, points, True, statuses={st.FAILED: points}, error=msg)
-            self.result.units_failed += 1
-        self.result.points_computed += points
-        self.result.compute_seconds += res.compute_seconds
-        self.result.write_seconds += res.write_seconds
-        self.result.cpu_seconds += res.cpu_seconds
-        self.result.units.append(res)
-        if self._bar is not None:
-            self._bar.update(points)
+            res.mirrored = [UnitResult(m, self.plan.points(m), True, statuses={st.FAILED: self.plan.points(m)},
+                                       error=msg, mirror_of=unit.name) for m in unit.mirrors]
+        results = [res, *res.mirrored]
+        for r in results:
+            self._record(r)
         now = time.time()
         if now - self._last_progress > PROGRESS_INTERVAL:
             self._write_progress(now)
         if on_unit is not None:
-            on_unit(res)
+            for r in results:
+                on_unit(r)
         return res
+
+    def _record(self, res: UnitResult) -> None:
+        r = self.result
+        if res.failed:
+            r.units_failed += 1
+        else:
+            r.units_computed += 1
+        r.units_mirrored += res.mirror_of is not None
+        r.points_computed += res.points
+        r.compute_seconds += res.compute_seconds
+        r.write_seconds += res.write_seconds
+        r.cpu_seconds += res.cpu_seconds
+        r.units.append(res)
+        if self._bar is not None:
+            self._bar.update(res.points)
 
     def _write_progress(self, now: float) -> None:
         self._last_progress = now
@@ -344,7 +371,7 @@ class Campaign:
                         continue
                     self.finish_unit(unit, "error", None, exc, on_unit)
                 else:  # cancelled: not a failure of the unit; it stays pending for the next run
-                    self.result.units_lost += 1
+                    self.result.units_lost += 1 + len(unit.mirrors)
                 fut.release()
                 self.result.wall_seconds = time.perf_counter() - t0
                 if _stopped(stop):
@@ -405,7 +432,7 @@ class Campaign:
                         continue
                     await asyncio.to_thread(self.finish_unit, unit, "error", None, exc, on_unit)
                 else:  # cancelled: stays pending
-                    self.result.units_lost += 1
+                    self.result.units_lost += 1 + len(unit.mirrors)
                 fut.release()
                 if _stopped(stop):
                     self.result.stopped = True
@@ -623,8 +650,9 @@ def _summary(campaign: Campaign) -> None:
     campaign._close_bar()
     r = campaign.result
     rate = f"{r.points_per_second:,.0f} points/s" if r.wall_seconds > 0 else ""
-    campaign.say(f"done: {r.units_computed} units computed, {r.units_failed} failed, {r.points_computed:,} points in "
-                 f"{r.wall_seconds:.1f} s ({rate}); atlas: {os.fspath(campaign.path)}")
+    mirrored = f" ({r.units_mirrored} as mirrors at -h)" if r.units_mirrored else ""
+    campaign.say(f"done: {r.units_computed} units computed{mirrored}, {r.units_failed} failed, "
+                 f"{r.points_computed:,} points in {r.wall_seconds:.1f} s ({rate}); atlas: {os.fspath(campaign.path)}")
 
 
 def resume_campaign(store: str | os.PathLike, **kw) -> CampaignResult:

@@ -8,14 +8,15 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as hs
 
-from sweep.plan import DONE, FAILED, PENDING, make_plan, pending_units, unit_states
+from sweep.plan import DONE, FAILED, PENDING, make_plan, pending_units, unit_states, with_mirrors
 from sweep.spec import parse_spec
 from tests.conftest import SMALL_SPEC
 from workers import status as st
 
 
-def _plan(n_c1=5, per_unit=2, n_omega=8, branch="both", h=(0.05,), gamma=(0.04,)):
+def _plan(n_c1=5, per_unit=2, n_omega=8, branch="both", h=(0.05,), gamma=(0.04,), method="phase-locked"):
     d = copy.deepcopy(SMALL_SPEC)
+    d["solver"]["method"] = method
     d["grid"]["c1"] = [float(x) for x in np.linspace(0.1, 0.9, n_c1)] if n_c1 > 1 else [0.5]
     d["grid"]["omega"] = {"start": -0.1, "stop": 0.6, "num": n_omega}
     d["grid"]["branch"] = branch
@@ -68,3 +69,42 @@ def test_pending_follows_the_status():
     assert names == ["0-0-0-1", "1-0-0-0", "1-0-0-2"]
     assert [u.name for u in pending_units(plan, states, retry_failed=True)] == ["0-0-0-1", "1-0-0-0", "1-0-0-1",
                                                                                 "1-0-0-2"]
+
+
+def test_a_unit_at_minus_h_is_committed_by_the_task_of_its_mirror_at_plus_h():
+    """With both signs of an h on the grid, each pair of units (same branch, gamma, c1 block) is one task, at
+    h > 0, carrying the unit at -h; an h without its -h, h = 0, a pair with one unit committed, and the general
+    path are units of their own. Every pending unit is committed by exactly one task."""
+    plan = _plan(h=(-0.07, -0.05, 0.0, 0.05, 0.1))  # one pair (+-0.05); -0.07, 0 and 0.1 alone
+    for u in plan.units():
+        m = plan.mirror(u)
+        if abs(u.h) == 0.05:
+            assert (m.h, m.branch, m.gamma, m.c1_start, m.c1_stop) == (-u.h, u.branch, u.gamma, u.c1_start, u.c1_stop)
+            assert plan.mirror(m) == u
+        else:
+            assert m is None, u
+    states = np.full(plan.unit_shape, PENDING, dtype=np.int8)
+    tasks = with_mirrors(plan, pending_units(plan, states))
+    covered = [t.name for t in tasks] + [m.name for t in tasks for m in t.mirrors]
+    assert sorted(covered) == sorted(u.name for u in plan.units())  # each unit once
+    assert len(tasks) == plan.n_units * 4 // 5  # the 6 units at h = -0.05 ride along
+    assert [t.h for t in tasks if t.mirrors] == [0.05] * 6 and all(m.h == -0.05 for t in tasks for m in t.mirrors)
+    assert [t.name for t in tasks] == sorted((t.name for t in tasks), key=lambda n: tuple(map(int, n.split("-"))))
+    keys = {plan.key(t) for t in tasks}
+    assert len(keys) == len(tasks) and not keys & {plan.key(u) for u in plan.units() if abs(u.h) == 0.05}
+    # one unit of a pair committed (or left pending alone by a run killed between the two commits): the other
+    # is computed as itself
+    rep = next(t for t in tasks if t.mirrors)
+    states[rep.index] = DONE  # the unit at +h is done, its mirror is not
+    other = next(t for t in tasks if t.mirrors and t.index != rep.index)
+    states[other.mirrors[0].index] = FAILED  # the unit at -h is failed: its partner alone, unless retried
+    alone = with_mirrors(plan, pending_units(plan, states))
+    assert rep.mirrors[0].index in [t.index for t in alone] and rep.index not in [t.index for t in alone]
+    assert next(t for t in alone if t.index == rep.mirrors[0].index).mirrors == ()
+    assert next(t for t in alone if t.index == other.index).mirrors == ()
+    retried = with_mirrors(plan, pending_units(plan, states, retry_failed=True))
+    assert next(t for t in retried if t.index == other.index).mirrors == other.mirrors
+    # the general path: no mirrors (its iterates at -h are its own)
+    general = _plan(h=(-0.05, 0.05), method="general")
+    assert all(general.mirror(u) is None for u in general.units())
+    assert len(with_mirrors(general, list(general.units()))) == general.n_units

@@ -429,6 +429,8 @@ class Dispatcher:
                     "points_per_second": run_points / elapsed if elapsed > 0 else None, **counts}
             if res.error:
                 data["error"] = res.error[:300]
+            if res.mirror_of:  # a unit at -h committed by the task of its mirror at +h (sweep.plan.with_mirrors)
+                data["mirror_of"] = res.mirror_of
             # the durable commit (an fsync) in a thread: the event loop keeps answering meanwhile; the
             # driver awaits it, so the unit events keep their order
             await asyncio.to_thread(st_store.retry_transient, self.db.update, cid, ("unit", data),

@@ -199,21 +199,22 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
             if status == "error" and campaign.is_stale_run(exc):
                 # records it, commits nothing
                 await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
-                uncommitted += 1
+                uncommitted += 1 + len(unit.mirrors)
             elif status in ("finished", "error"):
-                res = await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
-                computed += 1
-                counts["units_done"] += 1
-                counts["points_done"] += res.points
-                if res.failed:
-                    counts["units_failed"] += 1
-                    counts["points_failed"] += res.points
-                if on_unit is not None:
-                    done = on_unit(res, dict(counts))
-                    if inspect.isawaitable(done):
-                        await done
+                first = await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
+                for res in (first, *first.mirrored):  # a unit at -h committed by the task of its mirror at +h
+                    computed += 1
+                    counts["units_done"] += 1
+                    counts["points_done"] += res.points
+                    if res.failed:
+                        counts["units_failed"] += 1
+                        counts["points_failed"] += res.points
+                    if on_unit is not None:
+                        done = on_unit(res, dict(counts))
+                        if inspect.isawaitable(done):
+                            await done
             else:  # cancelled: not committed, it stays pending
-                uncommitted += 1
+                uncommitted += 1 + len(unit.mirrors)
                 if not (forced or abort.is_set()):
                     lost = True  # cancelled by someone else than us: the client lost the scheduler
                     log.warning("%s: unit %s came back %s (%s); the campaign goes back to the queue",
@@ -226,7 +227,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                 await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 5)
         for task in list(trackers):
             task.cancel()
-    left = len(todo) + len(inflight) + uncommitted
+    left = sum(1 + len(u.mirrors) for u in todo) + sum(1 + len(u.mirrors) for _, u in inflight.values()) + uncommitted
     if abort.is_set() or lost:
         return RunOutcome("lost", "the dask scheduler was lost" if lost else "aborted", computed, left)
     if stop.is_set() and left:
