@@ -256,9 +256,10 @@ class SolverSpec(BaseModel):
     tol: float = Field(1e-10, gt=0, lt=1, allow_inf_nan=False)
     max_iter: int = Field(30, ge=1, le=10_000)
     # phase-locked eigenvalues: "dense" (LAPACK, the reference), "tridiagonal" (workers.spectrum_tridiagonal,
-    # O(M^2), max Re lambda certified to 1e-10) or "structured" (workers.spectrum_structured); in the hash: the
+    # O(M^2), max Re lambda certified to 1e-10), "tridiagonal-warm" (the same, its hopeless points warm-started
+    # from the line's previous spectra) or "structured" (workers.spectrum_structured); in the hash: the
     # methods agree only to round-off. docs/spectra.md
-    spectrum: Literal["dense", "tridiagonal", "structured"] = "dense"
+    spectrum: Literal["dense", "tridiagonal", "tridiagonal-warm", "structured"] = "dense"
     # a fraction of the points recomputed with the dense spectrum; the difference is the spectrum_audit variable
     audit_fraction: float = Field(0.0, ge=0, le=1, allow_inf_nan=False)
 

@@ -297,17 +297,40 @@ def test_warm_start_from_a_wrong_line_equals_dense(monkeypatch):
     assert d["warm_refused"] + d["warm"] <= n
 
 
+def test_the_warm_spectrum_warm_starts_the_hopeless_points_and_the_plain_one_does_not(monkeypatch):
+    """``spectrum = "tridiagonal-warm"`` (a spec value): on a line whose every cold attempt is hopeless, the points
+    after the first two are tried from the line's previous spectra and some certified so; the line equals LAPACK
+    to 1e-9 with the same leading types. ``"tridiagonal"`` (with the module switch off) never tries one."""
+    omega = np.linspace(0.05, 0.4, 36)
+    dense = solve_line(omega, 0.3, 0.05, 0.04, -1, cells=20, with_mode=False).arrays
+    ok = dense["status"] == st.OK
+    assert ok.sum() == omega.size
+    monkeypatch.setattr(tri, "certified_sigma", lambda *a, **kw: (None, {"reason": "hopeless", "candidates": 1}))
+    monkeypatch.setattr(tri, "WARM_START", False)
+    monkeypatch.setattr(tri, "WARM_FAIL_STREAK", 10**6)  # every point tries (19 of 34 tries certify here)
+    for spectrum, warm in (("tridiagonal", False), ("tridiagonal-warm", True)):
+        before = dict(tri.STATS)
+        fast = solve_line(omega, 0.3, 0.05, 0.04, -1, cells=20, with_mode=False, spectrum=spectrum).arrays
+        np.testing.assert_allclose(fast["max_re_lambda"], dense["max_re_lambda"], rtol=0, atol=1e-9)
+        assert np.array_equal(fast["leading_imag"] > 1e-7, dense["leading_imag"] > 1e-7)
+        d = {k: tri.STATS[k] - before[k] for k in tri.STATS}
+        if warm:
+            assert d["warm"] >= 8 and d["warm_refused"] >= 1 and d["warm"] + d["fallback"] == omega.size, d
+        else:
+            assert d["warm"] == d["warm_refused"] == 0 and d["fallback"] == omega.size, d
+
+
 @pytest.mark.slow
 def test_warm_start_certifies_narrow_gap_points_at_200_cells(monkeypatch):
-    """c1 = 0.95, 200 cells, s = -1, nu from about 0.2 on: every reduction is hopeless there; with WARM_START some
+    """c1 = 0.95, 200 cells, s = -1, nu from about 0.2 on: every reduction is hopeless there; with the warm start
+    (``spectrum = "tridiagonal-warm"``) some
     points are certified from the previous points' spectra, and the whole line equals LAPACK to 1e-9 with the same
     leading type."""
     omega = np.linspace(0.18, 0.285, 7)
     dense = solve_line(omega, 0.95, 0.05, 0.04, -1, cells=200, with_mode=False).arrays
-    monkeypatch.setattr(tri, "WARM_START", True)
     monkeypatch.setattr(tri, "WARM_FAIL_STREAK", 10**6)
     before = dict(tri.STATS)
-    fast = solve_line(omega, 0.95, 0.05, 0.04, -1, cells=200, with_mode=False, spectrum="tridiagonal").arrays
+    fast = solve_line(omega, 0.95, 0.05, 0.04, -1, cells=200, with_mode=False, spectrum="tridiagonal-warm").arrays
     ok = dense["status"] == st.OK
     assert ok.sum() == omega.size
     np.testing.assert_allclose(fast["max_re_lambda"][ok], dense["max_re_lambda"][ok], rtol=0, atol=1e-9)

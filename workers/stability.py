@@ -32,7 +32,7 @@ __all__ = ["Spectrum", "phase_locked_spectrum", "general_spectrum", "leading_ind
 # how sigma in eig(B A) is computed on the phase-locked path: LAPACK's dense eigenvalues (the reference), the
 # O(M^2) tridiagonal reduction with a certified max Re lambda of workers.spectrum_tridiagonal, or the
 # simultaneous iteration of workers.spectrum_structured (both dense where they cannot certify)
-SPECTRUM_METHODS = ("dense", "tridiagonal", "structured")
+SPECTRUM_METHODS = ("dense", "tridiagonal", "tridiagonal-warm", "structured")
 
 TIE = 1e-9
 
@@ -120,7 +120,9 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     eigenvalues of the M x M matrix (the reference); ``"tridiagonal"`` the O(M^2) structure-preserving
     reduction of :mod:`workers.spectrum_tridiagonal` with max Re lambda certified to 1e-10 against B A itself
     (dense where it cannot certify; with a ``tracker``, dense at once deep in a run of hopeless points of the line,
-    ``workers.spectrum_tridiagonal.HopelessStreak``); ``"structured"`` is the certified simultaneous iteration
+    ``workers.spectrum_tridiagonal.HopelessStreak``); ``"tridiagonal-warm"`` the same with the warm start of the
+    hopeless points from the line's previous spectra (``warm=True`` of ``workers.spectrum_tridiagonal.line_sigma``,
+    same certificate: a wrong start is only refused); ``"structured"`` is the certified simultaneous iteration
     of :mod:`workers.spectrum_structured`, warm-started from ``tracker`` (the previous points of the same
     omega line), dense where it cannot certify. Both return all 2M eigenvalues. The leading eigenmode comes
     from inverse iteration with a banded LU of B A (O(M)), whatever the method.
@@ -133,12 +135,14 @@ def phase_locked_spectrum(phi: np.ndarray, lat: Lattice, nu: float, chi: float, 
     bands = ba_bands(a_diag, b_diag, lat.kappa)
     if method == "dense":
         sigma = np.linalg.eigvals(bands_to_dense(bands))
-    elif method == "tridiagonal":
-        # not certified (nor from a warm start, workers.spectrum_tridiagonal.WARM_START), or skipped deep in a run of
-        # hopeless points: the reference path, computed by line_sigma so that its spectrum starts the next point
+    elif method in ("tridiagonal", "tridiagonal-warm"):
+        # not certified (nor from a warm start: "tridiagonal-warm", or workers.spectrum_tridiagonal.WARM_START), or
+        # skipped deep in a run of hopeless points: the reference path, computed by line_sigma so that its
+        # spectrum starts the next point
         sigma = _tri.line_sigma(a_diag, b_diag, lat.kappa, bands, gamma, exact_zero=chi == 0.0,
                                 streak=tracker.hopeless if tracker is not None else None, nu=nu,
-                                dense=lambda: np.linalg.eigvals(bands_to_dense(bands)))
+                                dense=lambda: np.linalg.eigvals(bands_to_dense(bands)),
+                                warm=True if method == "tridiagonal-warm" else None)
     else:
         sigma, _ = structured_sigma(bands, nu, tracker)
     if chi == 0.0:
