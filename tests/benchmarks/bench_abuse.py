@@ -6,7 +6,9 @@ quiet and under abuse.
 
 One `sweep serve` (embedded cluster, 2 worker processes) on 127.0.0.1 in a temporary state directory,
 two tokens. ``mallory`` first computes a campaign of many (branch, gamma, h) rows (a costly `/summary`).
-Then mallory submits a second campaign (it runs, and her streams follow it), ``bob`` submits one, and a
+Then mallory submits a second campaign (it runs, and her streams follow it), ``bob`` submits one (both of
+``--victim-cells`` cells, so that they still run when the abused phase ends: ``comparable`` in the output,
+and ``within_target`` is null otherwise; at 12 cells they finished early on a fast machine), and a
 probe reads `GET /v1/health` and bob's `GET /v1/campaigns/{id}`
 one after the other for ``--seconds`` (quiet), then for ``--seconds`` more while a separate process,
 as mallory: runs ``--summaries`` concurrent loops of `GET /summary` on her campaign, holds ``--streams``
@@ -192,6 +194,9 @@ def main() -> None:
     ap.add_argument("--idle", type=int, default=300)
     ap.add_argument("--pin", action="store_true", help="the abuser on one core, the service and the probe on another")
     ap.add_argument("--pause", type=float, default=0.0, help="seconds an abuser's loop waits after a refusal")
+    ap.add_argument("--victim-cells", type=int, default=40,
+                    help="lattice of the two running campaigns (bob's, and the one mallory's streams follow): "
+                         "large enough that both still run at the end of the abused phase")
     args = ap.parse_args()
     if args.summaries + args.streams + args.idle > 2000 or args.seconds > 120:
         raise SystemExit("bounded: at most 2000 connections and 120 s per phase")
@@ -219,11 +224,11 @@ def main() -> None:
                 rows = len(m.get(f"/campaigns/{target}/summary", timeout=120).json()["rows"])
                 one_summary_ms = (time.perf_counter() - t) * 1000
                 # her streams follow a campaign that runs (a finished one's stream ends at once)
-                r = m.post("/campaigns", json=victim_spec(cells=11))
+                r = m.post("/campaigns", json=victim_spec(cells=args.victim_cells - 1))
                 r.raise_for_status()
                 stream_cid = r.json()["id"]
             with svc.client(bob) as b:
-                r = b.post("/campaigns", json=victim_spec())
+                r = b.post("/campaigns", json=victim_spec(cells=args.victim_cells))
                 r.raise_for_status()
                 cid = r.json()["id"]
             service = psutil.Process(svc.proc.pid)
@@ -244,11 +249,17 @@ def main() -> None:
             proc.join(timeout=30)
             with svc.client(bob) as b:
                 state_of_victim = b.get(f"/campaigns/{cid}").json()["state"]
+            with svc.client(mallory) as m:
+                state_of_followed = m.get(f"/campaigns/{stream_cid}").json()["state"]
         finally:
             svc.stop()
         if time.monotonic() - t_start > LIMIT:
             print(f"warning: the run took {time.monotonic() - t_start:.0f} s (limit {LIMIT:.0f})", file=sys.stderr)
-    result = {"summary_rows": rows, "one_summary_ms": one_summary_ms, "victim_state_at_end": state_of_victim}
+    # both campaigns must still run at the end, or the abused phase measured another workload (a finished
+    # campaign's cached JSON; streams that end at once and reopen): a run where one finished is not comparable
+    result = {"summary_rows": rows, "one_summary_ms": one_summary_ms, "victim_state_at_end": state_of_victim,
+              "followed_state_at_end": state_of_followed,
+              "comparable": state_of_victim == state_of_followed == "running"}
     for name in ("health", "progress"):
         q, a = _stats(quiet[name]), _stats(abused[name])
         result[name] = {"quiet": q, "abused": a, "p99_ratio": a["p99_ms"] / q["p99_ms"],
@@ -262,7 +273,8 @@ def main() -> None:
     result["cores"] = {"available": cores, "pinned": bool(args.pin), "service_and_probe": service_core,
                        "abuser": abuser_core}
     result["target_p99_ratio"] = 2.0
-    result["within_target"] = all(result[n]["p99_ratio"] <= 2.0 for n in ("health", "progress"))
+    result["within_target"] = all(result[n]["p99_ratio"] <= 2.0 for n in ("health", "progress")) \
+        if result["comparable"] else None
     result["load_average"] = {"start": load_start, "end": os.getloadavg()}
     print(json.dumps(result, indent=1))
 
