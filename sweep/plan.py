@@ -46,6 +46,11 @@ class Unit:
     mirrors: tuple[Unit, ...] = field(default=(), compare=False, repr=False)
 
     @property
+    def commits(self) -> int:
+        """How many units its task commits: itself and its mirrors."""
+        return 1 + len(self.mirrors)
+
+    @property
     def region(self) -> dict[str, slice]:
         """The unit's region in the atlas, as integer slices (for ``to_zarr(region=...)``)."""
         ib, ig, ih, _ = self.index

@@ -171,7 +171,7 @@ class Campaign:
                 self.say(f"found {len(scan.torn)} torn status chunk(s); their units will be recomputed")
             self.pending = with_mirrors(self.plan, pending_units(self.plan, scan.states,
                                                                  retry_failed=self.retry_failed))
-            n_pending = sum(1 + len(u.mirrors) for u in self.pending)
+            n_pending = sum(u.commits for u in self.pending)
             n_mirrors = n_pending - len(self.pending)
             done = scan.count(DONE) + (scan.count(FAILED) if not self.retry_failed else 0)
             self.result = CampaignResult(str(self.path), self.plan.hash, self.plan.n_units, done,
@@ -252,7 +252,7 @@ class Campaign:
         if self.progress and self.pending:
             from tqdm.auto import tqdm
 
-            total = sum(self.plan.points(u) * (1 + len(u.mirrors)) for u in self.pending)
+            total = sum(self.plan.points(u) * u.commits for u in self.pending)
             self._bar = tqdm(total=total, unit="pt", desc="points", file=sys.stderr,
                              smoothing=0.1, mininterval=0.5)
 
@@ -266,7 +266,7 @@ class Campaign:
             # the unit stays pending for the next run; never commit it as failed
             self.say(f"unit {unit.name}: its task belonged to a run that no longer holds the lock; "
                      f"not committed, it stays pending (`sweep resume` computes it)")
-            self.result.units_lost += 1 + len(unit.mirrors)
+            self.result.units_lost += unit.commits
             res = UnitResult(unit, 0, False, error=str(error).splitlines()[0])
             if on_unit is not None:
                 on_unit(res)
@@ -371,7 +371,7 @@ class Campaign:
                         continue
                     self.finish_unit(unit, "error", None, exc, on_unit)
                 else:  # cancelled: not a failure of the unit; it stays pending for the next run
-                    self.result.units_lost += 1 + len(unit.mirrors)
+                    self.result.units_lost += unit.commits
                 fut.release()
                 self.result.wall_seconds = time.perf_counter() - t0
                 if _stopped(stop):
@@ -432,7 +432,7 @@ class Campaign:
                         continue
                     await asyncio.to_thread(self.finish_unit, unit, "error", None, exc, on_unit)
                 else:  # cancelled: stays pending
-                    self.result.units_lost += 1 + len(unit.mirrors)
+                    self.result.units_lost += unit.commits
                 fut.release()
                 if _stopped(stop):
                     self.result.stopped = True

@@ -199,7 +199,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
             if status == "error" and campaign.is_stale_run(exc):
                 # records it, commits nothing
                 await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
-                uncommitted += 1 + len(unit.mirrors)
+                uncommitted += unit.commits
             elif status in ("finished", "error"):
                 first = await asyncio.to_thread(campaign.finish_unit, unit, status, value, exc, None)
                 for res in (first, *first.mirrored):  # a unit at -h committed by the task of its mirror at +h
@@ -214,7 +214,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                         if inspect.isawaitable(done):
                             await done
             else:  # cancelled: not committed, it stays pending
-                uncommitted += 1 + len(unit.mirrors)
+                uncommitted += unit.commits
                 if not (forced or abort.is_set()):
                     lost = True  # cancelled by someone else than us: the client lost the scheduler
                     log.warning("%s: unit %s came back %s (%s); the campaign goes back to the queue",
@@ -227,7 +227,7 @@ async def _drive_units(campaign: Campaign, client, stop: asyncio.Event, abort: a
                 await asyncio.wait_for(client.cancel([f for f, _ in inflight.values()]), 5)
         for task in list(trackers):
             task.cancel()
-    left = sum(1 + len(u.mirrors) for u in todo) + sum(1 + len(u.mirrors) for _, u in inflight.values()) + uncommitted
+    left = sum(u.commits for u in todo) + sum(u.commits for _, u in inflight.values()) + uncommitted
     if abort.is_set() or lost:
         return RunOutcome("lost", "the dask scheduler was lost" if lost else "aborted", computed, left)
     if stop.is_set() and left:
