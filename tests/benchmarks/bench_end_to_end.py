@@ -2,13 +2,16 @@
 
     python tests/benchmarks/bench_end_to_end.py [--cells 50 200] [--omega-num 41 11] [--c1-num 8 4]
                                                 [--baseline-points 12 3] [--spectra tridiagonal dense]
+                                                [--h 0.05] [--c1-per-unit 1]
 
 For each lattice size: one ``sweep run SPEC --workers 2 --no-progress`` subprocess per ``[solver] spectrum``
 (a fresh store; the wall time from the launch of the CLI to its exit, so interpreter start-up, the cluster's
 start-up, the scheduling and the zarr writes all count), on the Fig. 5 driven grid thinned to
 ``--omega-num`` omega x ``--c1-num`` c1 (c1 from 0.05 to 0.95, so the narrow-gap lines are in), Gamma = 0.04,
-h = 0.05, both branches, ``[verdict] factors = []`` (the paper's method judges no point on larger lattices;
-the verdict's own cost is in ``bench_verdict.py``).
+h = 0.05 (``--h -0.05 0.05``: both signs, as Fig. 5; the campaign then commits the units at -h as mirrors of
+those at +h, docs/campaigns.md, and the script prints the ratio per atlas point and per computed point), both
+branches, ``--c1-per-unit`` c1 values per unit (1; the Fig. 5 spec has 8), ``[verdict] factors = []`` (the
+paper's method judges no point on larger lattices; the verdict's own cost is in ``bench_verdict.py``).
 
 The baseline is the paper-style method of ``tests/benchmarks/bench_point.py``: ``scipy.optimize.fsolve`` on
 the 2M real unknowns with its finite-difference Jacobian, warm-started along omega, then a dense ``eig`` of
@@ -45,15 +48,16 @@ import numpy as np  # noqa: E402
 GAMMA, H = 0.04, 0.05
 
 
-def spec(store: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> dict:
+def spec(store: Path, cells: int, omega_num: int, c1_num: int, spectrum: str, hs: list[float] = (H,),
+         c1_per_unit: int = 1) -> dict:
     return {
         "lattice": {"cells": cells},
         "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": omega_num},
                  "c1": {"start": 0.05, "stop": 0.95, "num": c1_num},
-                 "h": [H], "gamma": [GAMMA], "branch": "both"},
+                 "h": list(hs), "gamma": [GAMMA], "branch": "both"},
         "solver": {"spectrum": spectrum},
         "verdict": {"factors": []},  # the paper's method has no larger-lattice verdict (docs/verdict.md)
-        "run": {"store": str(store), "c1_per_unit": 1},
+        "run": {"store": str(store), "c1_per_unit": min(c1_per_unit, c1_num)},
     }
 
 
@@ -62,9 +66,11 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str) -> tuple[float, int, float]:
+def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str, hs: list[float] = (H,),
+              c1_per_unit: int = 1) -> tuple[float, int, float]:
     path = work / f"e2e-{cells}-{spectrum}.json"
-    path.write_text(json.dumps(spec(work / f"e2e-{cells}-{spectrum}.zarr", cells, omega_num, c1_num, spectrum)))
+    path.write_text(json.dumps(spec(work / f"e2e-{cells}-{spectrum}.zarr", cells, omega_num, c1_num, spectrum, hs,
+                                    c1_per_unit)))
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                PYTHONWARNINGS="ignore")
     cpu0 = _children_cpu()
@@ -72,7 +78,7 @@ def sweep_run(work: Path, cells: int, omega_num: int, c1_num: int, spectrum: str
     subprocess.run([sys.executable, "-m", "sweep.cli", "run", str(path), "--workers", "2", "--no-progress",
                     "--dashboard", "none"], check=True, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    return wall, 2 * omega_num * c1_num, _children_cpu() - cpu0
+    return wall, 2 * len(hs) * omega_num * c1_num, _children_cpu() - cpu0
 
 
 def baseline_per_point(cells: int, points: int) -> tuple[float, float]:
@@ -103,8 +109,12 @@ def main() -> int:
     ap.add_argument("--c1-num", type=int, nargs="+", default=[8, 4], help="per lattice size")
     ap.add_argument("--baseline-points", type=int, nargs="+", default=[12, 3], help="per lattice size")
     ap.add_argument("--spectra", nargs="+", default=["tridiagonal", "dense"])
+    ap.add_argument("--h", type=float, nargs="+", default=[H], help="h values of the grid (-0.05 0.05: Fig. 5's)")
+    ap.add_argument("--c1-per-unit", type=int, default=1)
     ap.add_argument("--workdir", default=None)
     args = ap.parse_args()
+    # the units computed: a unit at -h whose partner at +h is in the grid is committed as its mirror
+    computed = len({abs(h) for h in args.h}) / len(args.h)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-e2e-"))
     work.mkdir(parents=True, exist_ok=True)
     for k, cells in enumerate(args.cells):
@@ -112,7 +122,7 @@ def main() -> int:
         base, base_cpu = baseline_per_point(cells, bpoints)
         rates, cpu_ratio = {}, {}
         for spectrum in args.spectra:
-            wall, points, cpu = sweep_run(work, cells, omega_num, c1_num, spectrum)
+            wall, points, cpu = sweep_run(work, cells, omega_num, c1_num, spectrum, args.h, args.c1_per_unit)
             rates[spectrum] = points / wall
             cpu_ratio[spectrum] = points * base_cpu / cpu
             print(f"cells={cells:4d}: sweep run, spectrum = {spectrum!r}: {points} points in {wall:.1f} s "
@@ -128,6 +138,11 @@ def main() -> int:
               ", ".join(f"{s} {r:.1f}x the baseline" for s, r in cpu_ratio.items()) +
               (f"; tridiagonal / dense {cpu_ratio['tridiagonal'] / cpu_ratio['dense']:.2f}x"
                if {"tridiagonal", "dense"} <= cpu_ratio.keys() else ""), flush=True)
+        if computed < 1:
+            print(f"cells={cells:4d}: per computed point (a {computed:.2f} share of the atlas's points: the units "
+                  "at -h are mirrors): " + ", ".join(f"{s} {computed * r / base_rate:.1f}x (wall), "
+                                               f"{computed * cpu_ratio[s]:.1f}x (core-s)" for s, r in rates.items()),
+                  flush=True)
     print(f"load average at the end: {os.getloadavg()}")
     return 0
 
