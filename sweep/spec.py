@@ -32,7 +32,7 @@ from sweep.errors import SpecError
 __all__ = ["Axis", "LatticeSpec", "GridSpec", "SolverSpec", "RunSpec", "CampaignSpec", "SizeEstimate",
            "VerdictSpec", "load_spec", "parse_spec", "canonical_json", "spec_hash", "estimate_size", "check_size",
            "ATLAS_FIELDS", "BYTES_PER_POINT", "DEFAULT_C1_PER_UNIT", "loads_spec_text", "nesting_depth",
-           "MAX_SPEC_DEPTH"]
+           "MAX_SPEC_DEPTH", "DEFAULT_SPECTRUM", "FORMER_DEFAULT_SPECTRUM"]
 
 # bytes per grid point on disk, uncompressed: 11 float64 variables, newton_iterations and cells_large int32,
 # status and verdict int8 (a literal, so that parsing a spec does not import the numerics; tests/test_spec.py
@@ -45,6 +45,10 @@ DEFAULT_C1_PER_UNIT = 8
 ATLAS_FIELDS = {"lattice": None, "grid": None, "solver": None, "verdict": None, "run": {"c1_per_unit"}}
 
 _FROZEN = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+# `[solver] spectrum` when a spec does not name it (SolverSpec), and the one before: atlases made by a spec that
+# named no spectrum before the default changed hold "dense" (docs/spectra.md, "The default")
+DEFAULT_SPECTRUM, FORMER_DEFAULT_SPECTRUM = "tridiagonal-warm", "dense"
 # above this many values a range is not checked for float resolution here (the size check refuses it first)
 MAX_AXIS_NUM = 2**40
 # the deepest nesting a spec needs is 3 (a table, an axis table, its keys); a body nested deeper is refused
@@ -255,11 +259,12 @@ class SolverSpec(BaseModel):
     method: Literal["phase-locked", "general"] = "phase-locked"
     tol: float = Field(1e-10, gt=0, lt=1, allow_inf_nan=False)
     max_iter: int = Field(30, ge=1, le=10_000)
-    # phase-locked eigenvalues: "dense" (LAPACK, the reference), "tridiagonal" (workers.spectrum_tridiagonal,
-    # O(M^2), max Re lambda certified to 1e-10), "tridiagonal-warm" (the same, its hopeless points warm-started
-    # from the line's previous spectra) or "structured" (workers.spectrum_structured); in the hash: the
-    # methods agree only to round-off. docs/spectra.md
-    spectrum: Literal["dense", "tridiagonal", "tridiagonal-warm", "structured"] = "dense"
+    # phase-locked eigenvalues: "tridiagonal-warm" (the default: workers.spectrum_tridiagonal, O(M^2), max Re
+    # lambda certified to 1e-10 against B A, dense where it cannot certify, its hopeless points warm-started from
+    # the line's previous spectra), "tridiagonal" (the same without the warm start), "dense" (LAPACK, the
+    # reference, and the former default) or "structured" (workers.spectrum_structured); in the hash: the methods
+    # agree only to round-off. docs/spectra.md
+    spectrum: Literal["dense", "tridiagonal", "tridiagonal-warm", "structured"] = DEFAULT_SPECTRUM
     # a fraction of the points recomputed with the dense spectrum; the difference is the spectrum_audit variable
     audit_fraction: float = Field(0.0, ge=0, le=1, allow_inf_nan=False)
 

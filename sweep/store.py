@@ -47,7 +47,15 @@ import numpy as np
 
 from sweep.errors import StoreError
 from sweep.plan import DIMS, DONE, FAILED, PENDING, Plan, Unit, make_plan, unit_states
-from sweep.spec import CampaignSpec, canonical_json, parse_spec, spec_diff, spec_hash
+from sweep.spec import (
+    DEFAULT_SPECTRUM,
+    FORMER_DEFAULT_SPECTRUM,
+    CampaignSpec,
+    canonical_json,
+    parse_spec,
+    spec_diff,
+    spec_hash,
+)
 from sweep.storage import Location, is_url, location
 from workers import status as st
 from workers import verdict as vd
@@ -257,8 +265,12 @@ def check_spec(path, spec: CampaignSpec) -> None:
              if d.split(":")[0] not in ("run.store", "run.retries", "run.max_points", "run.window")]
     what = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "") if diffs else \
         f"hash {stored_hash} != {spec_hash(spec)}"
+    former = stored.get("solver", {}).get("spectrum") == FORMER_DEFAULT_SPECTRUM != spec.solver.spectrum
+    hint = (f" (a spec that names no `[solver] spectrum` now means {DEFAULT_SPECTRUM!r}: name spectrum = "
+            f"{FORMER_DEFAULT_SPECTRUM!r} to continue an atlas made with the former default)"
+            if former and spec.solver.spectrum == DEFAULT_SPECTRUM else "")
     raise StoreError(f"{_name(path)!r} holds an atlas of another spec ({what}); use another `run.store` "
-                     f"or continue it with `sweep resume {_name(path)}`")
+                     f"or continue it with `sweep resume {_name(path)}`{hint}")
 
 
 def _template_complete(path) -> bool:

@@ -126,10 +126,12 @@ def test_campaign_over_tls(tls_cluster):
     assert r.returncode == 0, r.stderr
     import xarray as xr
 
+    from sweep.spec import load_spec
     from workers.unit import compute_unit
 
     ds = xr.open_zarr(store)
-    ref = compute_unit(ds.omega.values, ds.c1.values, 0.05, 0.04, 1, cells=8)
+    ref = compute_unit(ds.omega.values, ds.c1.values, 0.05, 0.04, 1, cells=8,
+                       spectrum=load_spec(spec).solver.spectrum)  # the spec's (the default) spectrum
     got = ds.sel(branch=1, gamma=0.04, h=0.05)
     assert np.array_equal(got.status.values, ref["status"])
     np.testing.assert_array_equal(got.power.values, ref["power"])

@@ -92,6 +92,9 @@ def test_emfile_in_the_service_does_not_fail_a_complete_campaign_nor_leak_its_lo
     token = add_token(state, "alice")
     spec = tiny_spec(cells=40, omega={"start": -0.1, "stop": 0.6, "num": 24})
     spec["run"]["c1_per_unit"] = 1
+    # the units after the first must still be running when the descriptors are taken: the dense spectrum keeps
+    # the workload this test was sized with (the default certified one finishes them before the trigger)
+    spec.setdefault("solver", {})["spectrum"] = "dense"
     from sweep.spec import parse_spec, spec_hash
 
     store = state / "atlases" / f"{spec_hash(parse_spec(spec))}.zarr"
@@ -136,6 +139,7 @@ def test_units_committed_after_kill9_get_their_events_at_restart(cluster, tmp_pa
     spec = tiny_spec(cells=40, omega={"start": -0.1, "stop": 0.6, "num": 24},
                      c1={"start": 0.15, "stop": 0.75, "num": 6})
     spec["run"]["c1_per_unit"] = 1
+    spec.setdefault("solver", {})["spectrum"] = "dense"  # units still in flight at the kill: as in the test above
     names = {u.name for u in _units(spec)}
     svc = EnvService(state, "--scheduler", cluster)
     try:

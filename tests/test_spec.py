@@ -305,3 +305,23 @@ def test_bytes_per_point_is_the_sum_over_the_atlas_variables():
     from workers.states import VARIABLES
 
     assert BYTES_PER_POINT == sum(np.dtype(dtype).itemsize for dtype in VARIABLES.values())
+
+
+def test_a_spec_that_names_no_spectrum_gets_the_certified_one_and_dense_keeps_its_hash():
+    # the default is the O(M^2) certified path (docs/spectra.md, "The default"); a spec naming "dense" keeps
+    # the hash it had when "dense" was the default, so its atlases stay continuable by it
+    from sweep.spec import DEFAULT_SPECTRUM, FORMER_DEFAULT_SPECTRUM
+
+    left_out = parse_spec(copy.deepcopy(SMALL_SPEC))
+    assert "spectrum" not in SMALL_SPEC.get("solver", {})
+    assert left_out.solver.spectrum == DEFAULT_SPECTRUM == "tridiagonal-warm"
+    named = copy.deepcopy(SMALL_SPEC)
+    named.setdefault("solver", {})["spectrum"] = DEFAULT_SPECTRUM
+    assert spec_hash(parse_spec(named)) == spec_hash(left_out)
+    named["solver"]["spectrum"] = FORMER_DEFAULT_SPECTRUM
+    dense = parse_spec(named)
+    assert spec_hash(dense) != spec_hash(left_out)
+    # the hash of a spec naming "dense" is the SHA-256 of its canonical JSON, which holds "spectrum": "dense"
+    # exactly as every spec's did before the default changed
+    assert '"spectrum":"dense"' in canonical_json(dense, atlas_only=True)
+    assert spec_hash(dense) == hashlib.sha256(canonical_json(dense, atlas_only=True).encode()).hexdigest()

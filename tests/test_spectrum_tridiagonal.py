@@ -337,3 +337,31 @@ def test_warm_start_certifies_narrow_gap_points_at_200_cells(monkeypatch):
     assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
     d = {k: tri.STATS[k] - before[k] for k in tri.STATS}
     assert d["points"] == omega.size and d["warm"] >= 1 and d["warm"] + d["fallback"] <= omega.size
+
+
+def test_the_default_atlas_equals_the_dense_atlas():
+    # a spec naming no spectrum gets the certified path (sweep.spec.DEFAULT_SPECTRUM): every variable of its atlas
+    # against the one of the same spec naming "dense", computed unit by unit in this process (both branches, the
+    # conservative and a driven case, c1 up to the narrow gap, omega up to the band edge): the same statuses,
+    # max Re lambda to 1e-9 with the leading eigenvalue's type, the state's numbers untouched (same Newton)
+    import copy
+
+    from sweep.spec import DEFAULT_SPECTRUM, parse_spec
+    from tests.conftest import SMALL_SPEC, reference_atlas
+
+    spec = copy.deepcopy(SMALL_SPEC)
+    spec["lattice"]["cells"] = 30
+    spec["grid"].update(omega={"start": -0.1, "stop": 0.6, "num": 15}, c1=[0.3, 0.6, 0.85, 0.95],
+                        h=[0.0, 0.05], gamma=[0.04])
+    assert parse_spec(spec).solver.spectrum == DEFAULT_SPECTRUM != "dense"
+    fast = reference_atlas(spec)
+    spec["solver"]["spectrum"] = "dense"
+    dense = reference_atlas(spec)
+    ok = dense["status"] == st.OK
+    assert np.array_equal(fast["status"], dense["status"]) and ok.sum() >= 80
+    assert np.max(np.abs(fast["max_re_lambda"][ok] - dense["max_re_lambda"][ok])) <= 1e-9
+    assert np.array_equal(fast["leading_imag"][ok] > 1e-7, dense["leading_imag"][ok] > 1e-7)
+    for name in ("power", "newton_iterations", "residual"):
+        np.testing.assert_array_equal(fast[name], dense[name])
+    unstable = ok & (dense["max_re_lambda"] > 1e-6)
+    assert unstable.any() and (ok & ~unstable).any()  # both verdicts are in the set

@@ -316,3 +316,29 @@ def test_a_store_being_made_by_a_live_run_is_named_locked_not_a_non_atlas(tmp_pa
             st.read_spec(path)
     finally:
         lock.release()
+
+
+def test_an_atlas_of_the_former_default_spectrum_names_the_fix(tmp_path, small_spec):
+    # a store made when a spec without `[solver] spectrum` meant "dense": the same spec file now means the
+    # certified path, another atlas; the refusal says so and how to continue it, and writes nothing
+    from sweep.spec import DEFAULT_SPECTRUM, FORMER_DEFAULT_SPECTRUM
+
+    old = parse_spec({**small_spec, "solver": {"spectrum": FORMER_DEFAULT_SPECTRUM}})
+    path = tmp_path / "old.zarr"
+    assert st_store.create_or_open(old, path) is True
+    before = sorted(p.relative_to(path) for p in path.rglob("*"))
+    now = parse_spec(small_spec).with_store(os.fspath(path))
+    assert now.solver.spectrum == DEFAULT_SPECTRUM
+    with pytest.raises(StoreError) as err:
+        st_store.create_or_open(now, path)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert f'solver.spectrum: "dense" -> "{DEFAULT_SPECTRUM}"' in msg
+    assert "name spectrum = 'dense'" in msg and "sweep resume" in msg
+    assert sorted(p.relative_to(path) for p in path.rglob("*")) == before
+    # another change of spectrum gets no such hint: it is not the former default's atlas
+    other = parse_spec({**small_spec, "solver": {"spectrum": "tridiagonal"}}).with_store(os.fspath(path))
+    with pytest.raises(StoreError) as err:
+        st_store.create_or_open(other, path)
+    assert "former default" not in str(err.value)
+    assert st_store.create_or_open(old.with_store(os.fspath(path)), path) is False  # the old spec continues it
