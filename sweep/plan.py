@@ -4,7 +4,8 @@ A unit is all of omega for a block of ``run.c1_per_unit`` c1 values at one (bran
 shape is (1, 1, 1, c1_per_unit, n_omega) in the atlas dimension order (branch, gamma, h, c1, omega); the
 last c1 block may be shorter. Which units are pending is a pure function of the plan and the stored
 ``status`` (:func:`unit_states`, :func:`pending_units`): no dask, no I/O. A unit at -h whose unit at +h is
-pending too is committed by the same task (:func:`with_mirrors`: the sign of h is not physics).
+pending too is committed by the same task, and a unit whose mirror is already committed is copied from it
+(:func:`with_mirrors`: the sign of h is not physics).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ FAILED = 2  # committed as failed by the driver (the task raised or kept killing
 class Unit:
     """One work unit: its indices in unit space (branch, gamma, h, c1 block) and its parameters.
 
-    ``mirrors``: the units at -h that its task also commits, with the same arrays (:func:`with_mirrors`)."""
+    ``mirrors``: the units at -h that its task also commits, with the same arrays; ``copy_of``: its mirror, already
+    committed, whose arrays its task copies instead of computing them (:func:`with_mirrors`)."""
 
     index: tuple[int, int, int, int]
     branch: int
@@ -44,6 +46,7 @@ class Unit:
     c1_start: int
     c1_stop: int
     mirrors: tuple[Unit, ...] = field(default=(), compare=False, repr=False)
+    copy_of: Unit | None = field(default=None, compare=False, repr=False)
 
     @property
     def commits(self) -> int:
@@ -101,7 +104,8 @@ class Plan:
 
     def key(self, unit: Unit) -> str:
         """The deterministic dask task key of a unit (same spec, same unit and mirrors -> same key)."""
-        return f"sweep-unit-{self.hash[:16]}-{unit.name}" + "".join(f"+{m.name}" for m in unit.mirrors)
+        return (f"sweep-unit-{self.hash[:16]}-{unit.name}" + "".join(f"+{m.name}" for m in unit.mirrors)
+                + (f"-copy-{unit.copy_of.name}" if unit.copy_of is not None else ""))
 
     def mirror(self, unit: Unit) -> Unit | None:
         """The unit at -h with the same branch, gamma and c1 block, if the campaign may commit one as the other.
@@ -205,19 +209,24 @@ def pending_units(plan: Plan, states: np.ndarray, *, retry_failed: bool = False)
     return [plan.unit(index) for index in zip(*np.nonzero(todo))]
 
 
-def with_mirrors(plan: Plan, pending: list[Unit]) -> list[Unit]:
+def with_mirrors(plan: Plan, pending: list[Unit], states: np.ndarray | None = None) -> list[Unit]:
     """The tasks for ``pending`` units: where a unit and its mirror (:meth:`Plan.mirror`) are both pending, the
     one at h > 0 carries the other in ``mirrors`` (computed once, committed to both regions) and the other is
-    left out; every other unit is its own task. Plan order of the tasks. A mirror left pending alone (its
-    partner committed, or a run killed between the two commits) is computed as itself: the same values."""
+    left out; a unit whose mirror is committed (``DONE`` in the unit ``states``: an atlas extended to -h, or a
+    run killed between the two commits of a pair) carries it in ``copy_of`` (its task copies the mirror's
+    arrays, the values it would compute, bit for bit); every other unit is its own task, computed (a mirror
+    committed as failed is not copied). Plan order of the tasks."""
     waiting = {u.index for u in pending}
     tasks = []
     for unit in pending:
         partner = plan.mirror(unit)
-        if partner is None or partner.index not in waiting:
+        if partner is not None and partner.index in waiting:
+            if unit.h > 0:
+                tasks.append(dataclasses.replace(unit, mirrors=(partner,)))
+        elif partner is not None and states is not None and states[partner.index] == DONE:
+            tasks.append(dataclasses.replace(unit, copy_of=partner))
+        else:
             tasks.append(unit)
-        elif unit.h > 0:
-            tasks.append(dataclasses.replace(unit, mirrors=(partner,)))
     return tasks
 
 

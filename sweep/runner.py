@@ -45,9 +45,17 @@ PROGRESS_INTERVAL = 2.0  # seconds between updates of the progress file
 
 # ---------------------------------------------------------------- the task
 def run_unit(store: str, unit: Unit, params: dict[str, Any], run_id: str | None) -> dict[str, Any]:
-    """The dask task: compute one unit and commit it into its region. Returns a small summary."""
+    """The dask task: compute one unit and commit it into its region (or, for a unit with ``copy_of``, copy its
+    committed mirror's arrays: sweep.plan.with_mirrors). Returns a small summary."""
     from workers.unit import compute_unit
 
+    if unit.copy_of is not None:
+        t0 = time.perf_counter()
+        out = st_store.read_unit(store, unit.copy_of)
+        st_store.write_unit(store, unit, out, run_id)
+        values, counts = np.unique(out["status"], return_counts=True)
+        return {"compute_seconds": 0.0, "write_seconds": time.perf_counter() - t0, "cpu_seconds": 0.0,
+                "statuses": {int(v): int(c) for v, c in zip(values, counts)}}
     cpu0 = time.thread_time()
     out = compute_unit(params["omega"], params["c1"], unit.h, unit.gamma, unit.branch, **params["solver"])
     cpu = time.thread_time() - cpu0
@@ -71,7 +79,7 @@ class UnitResult:
     statuses: dict[int, int] = field(default_factory=dict)
     error: str | None = None
     cpu_seconds: float = 0.0  # CPU time of the compute (less than compute_seconds when the machine is shared)
-    mirror_of: str | None = None  # committed by the task of this unit (its mirror at +h), not computed itself
+    mirror_of: str | None = None  # its values are those of this unit (its mirror), committed with it or copied
     mirrored: list[UnitResult] = field(default_factory=list)  # the results of ``unit.mirrors``, committed with it
 
 
@@ -170,16 +178,20 @@ class Campaign:
             if scan.torn:
                 self.say(f"found {len(scan.torn)} torn status chunk(s); their units will be recomputed")
             self.pending = with_mirrors(self.plan, pending_units(self.plan, scan.states,
-                                                                 retry_failed=self.retry_failed))
+                                                                 retry_failed=self.retry_failed), scan.states)
             n_pending = sum(u.commits for u in self.pending)
             n_mirrors = n_pending - len(self.pending)
+            n_copies = sum(u.copy_of is not None for u in self.pending)
             done = scan.count(DONE) + (scan.count(FAILED) if not self.retry_failed else 0)
             self.result = CampaignResult(str(self.path), self.plan.hash, self.plan.n_units, done,
                                          torn_units=len(scan.torn))
             n_failed = scan.count(FAILED)
             what = "created" if created else "reopened"
             extra = f", {n_failed} failed (retry with --retry-failed)" if n_failed and not self.retry_failed else ""
-            mirrored = f" ({n_mirrors} of them at -h, as the mirror of a unit at +h)" if n_mirrors else ""
+            mirrored = ", ".join(([f"{n_mirrors} of them at -h, as the mirror of a unit at +h"] if n_mirrors else [])
+                                 + ([f"{n_copies} copied from their committed mirror at the other sign of h"]
+                                    if n_copies else []))
+            mirrored = f" ({mirrored})" if mirrored else ""
             self.say(f"store: {what} {os.fspath(self.path)}: {done} of {self.plan.n_units} units done{extra}, "
                      f"{n_pending} to compute{mirrored}")
             if self.pending:  # a run that computes something is recorded for `sweep status`
@@ -273,7 +285,8 @@ class Campaign:
             return res
         if status == "finished":
             res = UnitResult(unit, points, False, value["compute_seconds"], value["write_seconds"], value["statuses"],
-                             cpu_seconds=value.get("cpu_seconds", 0.0))
+                             cpu_seconds=value.get("cpu_seconds", 0.0),
+                             mirror_of=unit.copy_of.name if unit.copy_of is not None else None)
             res.mirrored = [UnitResult(m, self.plan.points(m), False, statuses=dict(value["statuses"]),
                                        mirror_of=unit.name) for m in unit.mirrors]
         else:
@@ -650,7 +663,8 @@ def _summary(campaign: Campaign) -> None:
     campaign._close_bar()
     r = campaign.result
     rate = f"{r.points_per_second:,.0f} points/s" if r.wall_seconds > 0 else ""
-    mirrored = f" ({r.units_mirrored} as mirrors at -h)" if r.units_mirrored else ""
+    where = "at -h" if all(u.unit.h < 0 for u in r.units if u.mirror_of) else "of a unit at the other sign of h"
+    mirrored = f" ({r.units_mirrored} as mirrors {where})" if r.units_mirrored else ""
     campaign.say(f"done: {r.units_computed} units computed{mirrored}, {r.units_failed} failed, "
                  f"{r.points_computed:,} points in {r.wall_seconds:.1f} s ({rate}); atlas: {os.fspath(campaign.path)}")
 

@@ -62,7 +62,7 @@ from workers import verdict as vd
 
 __all__ = ["VARIABLE_ATTRS", "COORD_ATTRS", "LOCK_NAME", "PROGRESS_NAME", "StoreLock", "ScanResult",
            "template_dataset", "create_or_open", "create_template", "read_attrs", "read_spec", "check_spec",
-           "scan", "write_unit", "write_failed", "uncommit", "remove_partials", "verify", "mark_updated",
+           "scan", "write_unit", "read_unit", "write_failed", "uncommit", "remove_partials", "verify", "mark_updated",
            "provenance", "read_progress", "write_progress", "store_path",
            "TRANSIENT_ERRNOS", "is_transient", "retry_transient"]
 
@@ -782,6 +782,24 @@ def write_unit(path, unit: Unit, arrays: dict[str, np.ndarray], run_id: str | No
     sync(_write_region(store, unit, arrays, [name for name in variables if name != "status"]))
     _check_lock(loc, run_id, unit)
     sync(_write_region(store, unit, arrays, ["status"]))
+
+
+def read_unit(path, unit: Unit) -> dict[str, np.ndarray]:
+    """One committed unit's arrays (each (n_c1, n_omega), every atlas variable), as ``write_unit`` takes them."""
+    from zarr.core.sync import sync
+
+    return sync(_read_region(location(path).zarr_store(read_only=True), unit, list(_variables())))
+
+
+async def _read_region(store, unit: Unit, names: list[str]) -> dict[str, np.ndarray]:
+    import asyncio
+
+    import zarr.api.asynchronous as za
+
+    group = await za.open_group(store, mode="r", use_consolidated=True)
+    targets = await asyncio.gather(*(group.getitem(name) for name in names))
+    values = await asyncio.gather(*(arr.getitem(unit.selection) for arr in targets))
+    return {name: np.asarray(v)[0, 0, 0] for name, v in zip(names, values, strict=True)}
 
 
 def failed_arrays(shape: tuple[int, int]) -> dict[str, np.ndarray]:

@@ -1,8 +1,9 @@
 """h and -h computed once (:func:`sweep.plan.with_mirrors`), end to end: the atlas of a grid holding both signs
 of h, computed by half as many tasks, equals every unit computed as itself (``reference_atlas``: in this
-process, no dask, no store), bit for bit; resuming after a unit of a pair was lost computes it as itself, and
-after both were lost, as one task again. On a LocalCluster with worker processes (the CLI runner's driver)
-and on the service's asynchronous driver (its ``unit`` events: one per unit, the mirrors named as such).
+process, no dask, no store), bit for bit; resuming after a unit of a pair was lost copies it from its committed
+mirror, and after both were lost computes them as one task again; an atlas extended to the other sign of h
+copies every new unit. On a LocalCluster with worker processes (the CLI runner's driver) and on the service's
+asynchronous driver (its ``unit`` events: one per unit, the mirrors named as such).
 """
 
 from __future__ import annotations
@@ -60,14 +61,18 @@ def test_a_grid_with_both_signs_of_h_computes_each_pair_once_and_the_same_atlas(
     assert st_store.verify(plan, store) == []
 
     # a unit at -h lost alone (a run killed between its two commits), and a unit at +h lost alone: each is
-    # computed as itself, and the atlas is the same
+    # copied from its committed mirror (no compute), and the atlas is the same
     pair = [u for u in plan.units() if u.h == 0.05]
     st_store.uncommit(store, plan.mirror(pair[0]))
     st_store.uncommit(store, pair[1])
     said.clear()
     again = run_campaign(spec, client=client, progress=False, say=said.append)
-    assert (again.units_computed, again.units_mirrored) == (2, 0), said
+    assert (again.units_computed, again.units_mirrored) == (2, 2), said
     assert sorted(r.unit.name for r in again.units) == sorted([plan.mirror(pair[0]).name, pair[1].name])
+    assert all(r.compute_seconds == 0 and r.mirror_of == plan.mirror(r.unit).name for r in again.units)
+    assert any("2 copied from their committed mirror" in line for line in said), said
+    assert any(line.startswith("done: 2 units computed (2 as mirrors of a unit at the other sign of h)")
+               for line in said), said
     assert_atlas_equal(st_store.open_dataset(store), reference)
     # both of a pair lost: one task again
     st_store.uncommit(store, pair[2])
@@ -75,6 +80,28 @@ def test_a_grid_with_both_signs_of_h_computes_each_pair_once_and_the_same_atlas(
     third = run_campaign(spec, client=client, progress=False, say=said.append)
     assert (third.units_computed, third.units_mirrored) == (2, 1)
     assert_atlas_equal(st_store.open_dataset(store), reference)
+
+
+@pytest.mark.parametrize("signs", [(0.05, -0.05), (-0.05, 0.05)], ids=["to -h", "to +h"])
+def test_an_atlas_extended_to_the_other_sign_of_h_copies_every_new_unit(tmp_path, client, signs):
+    from sweep import extend
+
+    have, add = signs
+    store = tmp_path / "atlas.zarr"
+    spec = _spec(store)
+    spec["grid"]["h"] = [have]
+    first = run_campaign(spec, client=client, progress=False, say=None)
+    assert (first.units_computed, first.units_mirrored) == (4, 0)
+    grown = extend.check_extension(store, add={"h": [add]})
+    said: list[str] = []
+    result = run_campaign(grown, client=client, progress=False, say=said.append, extend=True)
+    plan = make_plan(grown)
+    assert (result.units_computed, result.units_mirrored, result.units_failed) == (4, 4, 0), said
+    assert all(r.unit.h == add and r.compute_seconds == 0 and r.mirror_of == plan.mirror(r.unit).name
+               for r in result.units)
+    assert any("4 to compute (4 copied from their committed mirror" in line for line in said), said
+    assert_atlas_equal(st_store.open_dataset(store), reference_atlas(grown.to_json_dict()))  # bit for bit
+    assert st_store.verify(plan, store) == []
 
 
 def test_the_service_driver_sends_one_event_per_unit_the_mirrors_named(tmp_path):

@@ -104,6 +104,14 @@ def test_a_unit_at_minus_h_is_committed_by_the_task_of_its_mirror_at_plus_h():
     assert next(t for t in alone if t.index == other.index).mirrors == ()
     retried = with_mirrors(plan, pending_units(plan, states, retry_failed=True))
     assert next(t for t in retried if t.index == other.index).mirrors == other.mirrors
+    # with the unit states: a unit whose mirror is committed copies it; one whose mirror failed is computed
+    known = with_mirrors(plan, pending_units(plan, states), states)
+    copy = next(t for t in known if t.index == rep.mirrors[0].index)
+    assert copy.copy_of == rep and copy.mirrors == () and copy.commits == 1
+    assert next(t for t in known if t.index == other.index).copy_of is None
+    assert sum(t.copy_of is not None for t in known) == 1
+    assert plan.key(copy) != plan.key(plan.unit(copy.index))  # a copy task is not the unit's compute task
+    assert [t.name for t in known] == [t.name for t in alone]
     # the general path: no mirrors (its iterates at -h are its own)
     general = _plan(h=(-0.05, 0.05), method="general")
     assert all(general.mirror(u) is None for u in general.units())

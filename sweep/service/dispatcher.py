@@ -429,7 +429,7 @@ class Dispatcher:
                     "points_per_second": run_points / elapsed if elapsed > 0 else None, **counts}
             if res.error:
                 data["error"] = res.error[:300]
-            if res.mirror_of:  # a unit at -h committed by the task of its mirror at +h (sweep.plan.with_mirrors)
+            if res.mirror_of:  # its values are its mirror's: committed by that unit's task, or copied (with_mirrors)
                 data["mirror_of"] = res.mirror_of
             # the durable commit (an fsync) in a thread: the event loop keeps answering meanwhile; the
             # driver awaits it, so the unit events keep their order
