@@ -1,7 +1,8 @@
-"""Benchmark: the cost of adding one Gamma value to an atlas, as a ratio to computing that slice alone.
+"""Benchmark: the cost of adding one Gamma (or -h) value to an atlas, as a ratio to computing that slice alone.
 
     python tests/benchmarks/bench_extend.py [--omega 141] [--c1 91] [--c1-stride 1] [--cells 50] [--workers 2]
-                                            [--factors 2,4 | --factors none] [--cases append,prepend,relayout]
+                                            [--factors 2,4 | --factors none]
+                                            [--cases append,prepend,relayout,minus_h]
 
 The defaults are the Fig. 5 atlas (141 omega x 91 c1, both branches, 50 cells, 8 c1 per unit). One embedded
 LocalCluster (processes, 1 thread each, BLAS threads 1), warmed up, computes:
@@ -15,8 +16,13 @@ LocalCluster (processes, 1 thread each, BLAS threads 1), warmed up, computes:
 4. the extension by Gamma = 0.02 (prepended: every old unit moves to a new chunk key and is copied), on a
    copy of the base atlas (T_prepend), and its re-layout alone (``sweep.extend.relayout``, T_relayout).
 
-Printed: T_append / T_slice, T_prepend / T_slice and T_relayout / T_slice (1.0 would mean the extension costs
-what the slice does; the excess is the re-layout, the scan and the template of the grown grid).
+5. (case ``minus_h``) the extension by h = -0.05 of a copy of the base atlas (h = 0.05): every new unit is the
+   mirror of a committed one and is copied from it, not computed (docs/campaigns.md, "h and -h"), against the
+   slice h = -0.05 alone (computed: a fresh store has no mirror to copy).
+
+Printed: T_append / T_slice, T_prepend / T_slice, T_relayout / T_slice and T_minus_h / T_slice (1.0 would mean
+the extension costs what the slice does; the excess is the re-layout, the scan and the template of the grown
+grid).
 ``--factors none`` leaves out the verdict's larger lattices (``[verdict] factors = []``: every unit cheaper, the
 same for every case);
 ``--c1-stride 2`` takes every 2nd c1 value of the grid (Fig. 5: 46 of 91). The load average is printed before
@@ -37,14 +43,14 @@ from pathlib import Path
 
 
 def spec(store: Path, n_omega: int, n_c1: int, cells: int, gamma: list[float], *, c1_stride: int = 1,
-         factors: list[int] | None = None) -> dict:
+         factors: list[int] | None = None, h: float = 0.05) -> dict:
     import numpy as np
 
     c1 = np.linspace(0.05, 0.95, n_c1)[::c1_stride].tolist() if c1_stride > 1 else {"start": 0.05, "stop": 0.95,
                                                                                       "num": n_c1}
     n = len(c1) if isinstance(c1, list) else n_c1
     d = {"lattice": {"cells": cells},
-         "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": n_omega}, "c1": c1, "h": [0.05], "gamma": gamma,
+         "grid": {"omega": {"start": -0.1, "stop": 0.6, "num": n_omega}, "c1": c1, "h": [h], "gamma": gamma,
                   "branch": "both"},
          "run": {"store": str(store), "c1_per_unit": min(8, n)}}
     if factors is not None:
@@ -74,7 +80,7 @@ def main() -> int:
     ap.add_argument("--c1-stride", type=int, default=1, help="every Nth c1 value of the grid (default 1: all)")
     ap.add_argument("--factors", default=None, help="verdict.factors, comma-separated, or none (default: the "
                                                     "spec's default)")
-    ap.add_argument("--cases", default="append,prepend,relayout", help="which extensions to time")
+    ap.add_argument("--cases", default="append,prepend,relayout,minus_h", help="which extensions to time")
     args = ap.parse_args()
     cases = set(args.cases.split(","))
     factors = None if args.factors is None else ([] if args.factors == "none" else
@@ -96,7 +102,8 @@ def main() -> int:
             run_campaign(spec(base, args.omega, args.c1, args.cells, [0.04], **grid), client=client, **kw)
             prepend = tmp / "prepend.zarr"
             relayout_only = tmp / "relayout.zarr"
-            for case, path in (("prepend", prepend), ("relayout", relayout_only)):
+            minus_h = tmp / "minus_h.zarr"
+            for case, path in (("prepend", prepend), ("relayout", relayout_only), ("minus_h", minus_h)):
                 if case in cases:
                     shutil.copytree(base, path)
 
@@ -121,6 +128,16 @@ def main() -> int:
                 times[case] = (time.perf_counter() - t0, gamma, r.cpu_seconds)
                 assert r.units_computed == units and r.units_already_done == units, (r.units_computed, units)
 
+            if "minus_h" in cases:
+                t0 = time.perf_counter()
+                r = run_campaign(spec(tmp / "slice-minus-h.zarr", args.omega, args.c1, args.cells, [0.04], h=-0.05,
+                                      **grid), client=client, **kw)
+                slices[-0.05] = (time.perf_counter() - t0, r.units_computed, r.cpu_seconds)
+                t0 = time.perf_counter()
+                r = run_campaign(extend.check_extension(minus_h, add={"h": [-0.05]}), client=client, extend=True, **kw)
+                times["minus_h"] = (time.perf_counter() - t0, -0.05, r.cpu_seconds)
+                assert r.units_computed == r.units_mirrored == slices[-0.05][1], (r.units_computed, r.units_mirrored)
+
             if "relayout" in cases:
                 t_slice, units = slice_alone(PREPEND)
                 grown = extend.check_extension(relayout_only, add={"gamma": [PREPEND]})
@@ -135,14 +152,17 @@ def main() -> int:
           f"cells, verdict.factors {'default' if factors is None else factors}; {units} units per Gamma slice; "
           f"{args.workers} workers")
     for gamma, (t, _units, cpu) in slices.items():
-        print(f"slice alone, Gamma {gamma:<6g}    {t:8.2f} s   (units' compute CPU {cpu:.1f} s)")
+        label = "h -0.05, Gamma 0.04" if gamma == -0.05 else f"Gamma {gamma:<6g}"
+        print(f"slice alone, {label:<19s}{t:8.2f} s   (units' compute CPU {cpu:.1f} s)")
     what = {"append": "extend, Gamma appended: ", "prepend": "extend, Gamma prepended:",
-            "relayout": "re-layout alone (prepend):"}
-    notes = {"append": "(old units kept in place)", "prepend": "(every old unit copied)", "relayout": ""}
+            "relayout": "re-layout alone (prepend):", "minus_h": "extend, h = -0.05 added:"}
+    notes = {"append": "(old units kept in place)", "prepend": "(every old unit copied)", "relayout": "",
+             "minus_h": "(every new unit copied from its mirror at +h)"}
     for case, (t, gamma, cpu) in times.items():
         t_slice, _units, cpu_slice = slices[gamma]
         extra = "" if cpu != cpu else f"; units' compute CPU {cpu:.1f} s, ratio {cpu / cpu_slice:.3f}"
-        print(f"{what[case]:27s}{t:8.2f} s   ratio {t / t_slice:.3f} to the slice of Gamma {gamma:g}{extra}  "
+        of = "h = -0.05" if case == "minus_h" else f"Gamma {gamma:g}"
+        print(f"{what[case]:27s}{t:8.2f} s   ratio {t / t_slice:.3f} to the slice of {of}{extra}  "
               f"{notes[case]}")
     load1 = os.getloadavg()
     print(f"load average before: {load0[0]:.1f} {load0[1]:.1f} {load0[2]:.1f}; after: {load1[0]:.1f} {load1[1]:.1f} "
