@@ -148,6 +148,7 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     n_c1 = len(range(0, args.c1, args.c1_stride))
+    units = next(iter(slices.values()))[1]  # per slice: the same for every Gamma and h
     print(f"grid: {args.omega} omega x {n_c1} c1 (of {args.c1}, stride {args.c1_stride}) x 2 branches, {args.cells} "
           f"cells, verdict.factors {'default' if factors is None else factors}; {units} units per Gamma slice; "
           f"{args.workers} workers")
