@@ -49,23 +49,20 @@ def run_unit(store: str, unit: Unit, params: dict[str, Any], run_id: str | None)
     committed mirror's arrays: sweep.plan.with_mirrors). Returns a small summary."""
     from workers.unit import compute_unit
 
-    if unit.copy_of is not None:
+    if unit.copy_of is not None:  # nothing to compute: the read counts as part of the write
         t0 = time.perf_counter()
         out = st_store.read_unit(store, unit.copy_of)
-        st_store.write_unit(store, unit, out, run_id)
-        values, counts = np.unique(out["status"], return_counts=True)
-        return {"compute_seconds": 0.0, "write_seconds": time.perf_counter() - t0, "cpu_seconds": 0.0,
-                "statuses": {int(v): int(c) for v, c in zip(values, counts)}}
-    cpu0 = time.thread_time()
-    out = compute_unit(params["omega"], params["c1"], unit.h, unit.gamma, unit.branch, **params["solver"])
-    cpu = time.thread_time() - cpu0
-    t0 = time.perf_counter()
+        compute, cpu = 0.0, 0.0
+    else:
+        cpu0 = time.thread_time()
+        out = compute_unit(params["omega"], params["c1"], unit.h, unit.gamma, unit.branch, **params["solver"])
+        compute, cpu = float(out["compute_seconds"]), time.thread_time() - cpu0
+        t0 = time.perf_counter()
     st_store.write_unit(store, unit, out, run_id)
     for mirror in unit.mirrors:  # the units at -h: the same arrays, bit for bit (sweep.plan.Plan.mirror)
         st_store.write_unit(store, mirror, out, run_id)
     values, counts = np.unique(out["status"], return_counts=True)
-    return {"compute_seconds": float(out["compute_seconds"]), "write_seconds": time.perf_counter() - t0,
-            "cpu_seconds": cpu,
+    return {"compute_seconds": compute, "write_seconds": time.perf_counter() - t0, "cpu_seconds": cpu,
             "statuses": {int(v): int(c) for v, c in zip(values, counts)}}
 
 
@@ -188,10 +185,10 @@ class Campaign:
             n_failed = scan.count(FAILED)
             what = "created" if created else "reopened"
             extra = f", {n_failed} failed (retry with --retry-failed)" if n_failed and not self.retry_failed else ""
-            mirrored = ", ".join(([f"{n_mirrors} of them at -h, as the mirror of a unit at +h"] if n_mirrors else [])
-                                 + ([f"{n_copies} copied from their committed mirror at the other sign of h"]
-                                    if n_copies else []))
-            mirrored = f" ({mirrored})" if mirrored else ""
+            parts = [f"{n_mirrors} of them at -h, as the mirror of a unit at +h"] if n_mirrors else []
+            if n_copies:
+                parts.append(f"{n_copies} copied from their committed mirror at the other sign of h")
+            mirrored = f" ({', '.join(parts)})" if parts else ""
             self.say(f"store: {what} {os.fspath(self.path)}: {done} of {self.plan.n_units} units done{extra}, "
                      f"{n_pending} to compute{mirrored}")
             if self.pending:  # a run that computes something is recorded for `sweep status`

@@ -265,10 +265,10 @@ def check_spec(path, spec: CampaignSpec) -> None:
              if d.split(":")[0] not in ("run.store", "run.retries", "run.max_points", "run.window")]
     what = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "") if diffs else \
         f"hash {stored_hash} != {spec_hash(spec)}"
-    former = stored.get("solver", {}).get("spectrum") == FORMER_DEFAULT_SPECTRUM != spec.solver.spectrum
+    former = (stored.get("solver", {}).get("spectrum") == FORMER_DEFAULT_SPECTRUM
+              and spec.solver.spectrum == DEFAULT_SPECTRUM)
     hint = (f" (a spec that names no `[solver] spectrum` now means {DEFAULT_SPECTRUM!r}: name spectrum = "
-            f"{FORMER_DEFAULT_SPECTRUM!r} to continue an atlas made with the former default)"
-            if former and spec.solver.spectrum == DEFAULT_SPECTRUM else "")
+            f"{FORMER_DEFAULT_SPECTRUM!r} to continue an atlas made with the former default)" if former else "")
     raise StoreError(f"{_name(path)!r} holds an atlas of another spec ({what}); use another `run.store` "
                      f"or continue it with `sweep resume {_name(path)}`{hint}")
 
@@ -740,18 +740,25 @@ def _check_lock(path, run_id: str | None, unit: Unit) -> None:
                             f"{_name(path)!r}; not committing")
 
 
+async def _arrays(store, mode: str, names: list[str]) -> list:
+    """The atlas arrays ``names`` of ``store`` (zarr's asynchronous API; consolidated: the metadata comes from the
+    root document, the store is never listed)."""
+    import asyncio
+
+    import zarr.api.asynchronous as za
+
+    group = await za.open_group(store, mode=mode, use_consolidated=True)
+    return await asyncio.gather(*(group.getitem(name) for name in names))
+
+
 async def _write_region(store, unit: Unit, arrays: dict[str, np.ndarray], names: list[str]) -> None:
     """Write one unit's chunk of each of ``names``, all at once (zarr's asynchronous API: the chunk writes
     overlap, 2.4x faster than xarray's variable-by-variable ``to_zarr(region=...)``, which wrote the same
     bytes: tests/test_store.py compares them chunk file by chunk file)."""
     import asyncio
 
-    import zarr.api.asynchronous as za
-
     variables = _variables()
-    # consolidated: the metadata comes from the root document; the store is never listed
-    group = await za.open_group(store, mode="r+", use_consolidated=True)
-    targets = await asyncio.gather(*(group.getitem(name) for name in names))
+    targets = await _arrays(store, "r+", names)
     sel = unit.selection
     await asyncio.gather(*(arr.setitem(sel, np.asarray(arrays[name], dtype=variables[name])[None, None, None])
                            for arr, name in zip(targets, names, strict=True)))
@@ -794,10 +801,7 @@ def read_unit(path, unit: Unit) -> dict[str, np.ndarray]:
 async def _read_region(store, unit: Unit, names: list[str]) -> dict[str, np.ndarray]:
     import asyncio
 
-    import zarr.api.asynchronous as za
-
-    group = await za.open_group(store, mode="r", use_consolidated=True)
-    targets = await asyncio.gather(*(group.getitem(name) for name in names))
+    targets = await _arrays(store, "r", names)
     values = await asyncio.gather(*(arr.getitem(unit.selection) for arr in targets))
     return {name: np.asarray(v)[0, 0, 0] for name, v in zip(names, values, strict=True)}
 
